@@ -1,0 +1,187 @@
+"""CERL end to end (Algorithm 2): `init` builds the run state, `generation` advances it by one generation."""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cerl_jax import allocation, champion, migration, population, portfolio, replay, rollout
+from cerl_jax.config import CERLConfig
+from cerl_jax.networks import Networks, make_networks
+
+
+@struct.dataclass
+class Hyperparams:
+    """Hyperparameters held as leaves, so a sweep can vmap over them (the gammas live in the portfolio)."""
+
+    ucb_c: jax.Array
+    value_alpha: jax.Array
+    exploration_noise: jax.Array
+
+    @classmethod
+    def from_config(cls, config: CERLConfig) -> "Hyperparams":
+        f32 = lambda v: jnp.asarray(v, jnp.float32)
+        return cls(f32(config.ucb_c), f32(config.value_alpha), f32(config.exploration_noise))
+
+
+@struct.dataclass
+class CERLState:
+    """Everything a run carries from one generation to the next."""
+
+    population: Any  # k actors' parameters, stacked (None without a population)
+    portfolio: portfolio.LearnerState | None  # q learners, stacked (None without learners)
+    buffer: replay.ReplayBuffer | None
+    allocation: jax.Array  # (b,) learner of each rollout slot for the next generation
+    hparams: Hyperparams
+    key: jax.Array
+    generation: jax.Array  # generations completed
+    env_steps: jax.Array  # env steps of all training rollouts so far (test episodes not counted)
+    update_debt: jax.Array  # learner updates owed but not yet run (a cycle runs policy_delay of them)
+    best_actor: Any  # parameters of the best champion tested so far
+    best_score: jax.Array
+
+
+@struct.dataclass
+class Metrics:
+    """Per-generation record (learner fields have one entry per learner)."""
+
+    generation: jax.Array
+    env_steps: jax.Array
+    generation_steps: jax.Array
+    champion_score: jax.Array
+    pop_max: jax.Array
+    pop_mean: jax.Array
+    fitness: jax.Array  # (k,) fitness of each member evaluated this generation
+    buffer_size: jax.Array
+    updates: jax.Array
+    learner_value: jax.Array
+    learner_count: jax.Array
+    learner_share: jax.Array
+    learner_test: jax.Array
+    learner_rollout_return: jax.Array
+    critic_loss: jax.Array
+    actor_loss: jax.Array
+
+
+def task_networks(task, config: CERLConfig) -> Networks:
+    """The actor and critic modules for a task's sizes and bounds."""
+    return make_networks(task.action_size, task.action_low, task.action_high, config.hidden_sizes,
+                         config.action_squash)
+
+
+def example_transition(task) -> replay.Transition:
+    obs = jnp.zeros((task.obs_size,), jnp.float32)
+    return replay.Transition(obs, jnp.zeros((task.action_size,), jnp.float32), jnp.zeros((), jnp.float32), obs,
+                             jnp.zeros((), bool), jnp.zeros((), bool))
+
+
+def init(key, config: CERLConfig, task, hparams: Hyperparams | None = None, gammas=None) -> CERLState:
+    """Algorithm 2, lines 1-6: portfolio, uniform allocation, population and an empty shared buffer."""
+    networks = task_networks(task, config)
+    pop_key, learner_key, best_key, run_key = jax.random.split(key, 4)
+    pop = None
+    if config.pop_size:
+        keys = jax.random.split(pop_key, config.pop_size)
+        pop = jax.vmap(lambda k: networks.init_actor(k, task.obs_size))(keys)
+    learners = buffer = None
+    if config.num_learners:
+        learners = portfolio.init_portfolio(learner_key, networks, task.obs_size, config, gammas)
+        buffer = replay.init(example_transition(task), config.buffer_capacity)
+    return CERLState(
+        population=pop, portfolio=learners, buffer=buffer,
+        allocation=allocation.initial_allocation(config.num_learners, config.rollout_size),
+        hparams=Hyperparams.from_config(config) if hparams is None else hparams, key=key,
+        generation=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
+        update_debt=jnp.zeros((), jnp.float32), best_actor=networks.init_actor(best_key, task.obs_size),
+        best_score=jnp.full((), -jnp.inf, jnp.float32))
+
+
+def _concat(*trees):
+    trees = [t for t in trees if t is not None]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
+
+
+def _take(tree, index):
+    return jax.tree.map(lambda x: x[index], tree)
+
+
+def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, Metrics]:
+    """One generation of Algorithm 2, jit-compilable; `config` and `task` are static."""
+    networks = task_networks(task, config)
+    k, q, b = config.pop_size, config.num_learners, config.rollout_size
+    key, k_roll, k_evo, k_train, k_alloc, k_test = jax.random.split(state.key, 6)
+    learners, pop, buffer = state.portfolio, state.population, state.buffer
+
+    # Evaluate the population (no noise) and run the b learner rollouts (noise sigma) together in one batch.
+    learner_actors = _take(learners.actor, state.allocation) if b else None
+    noise = jnp.concatenate([jnp.zeros(k), jnp.full(b, state.hparams.exploration_noise)])
+    episodes = rollout.run_episodes(task, networks, _concat(pop, learner_actors), k_roll, noise,
+                                    collect=q > 0)
+    fitness, slot_scores = episodes.returns[:k], episodes.returns[k:]
+    generation_steps = episodes.env_steps
+
+    # Rank, keep elites, select, cross over, mutate.
+    if k:
+        best = champion.select(pop, fitness)
+        pop, inherited = population.evolve(k_evo, pop, fitness, config)
+
+    if q:
+        # Each learner's value and rollout count from its noisy rollouts.
+        values, counts = allocation.update_values(learners.value, learners.count, state.allocation, slot_scores,
+                                                  state.hparams.value_alpha)
+        learners = learners.replace(value=values, count=counts)
+        # Every step of every actor enters the shared buffer.
+        buffer = replay.add(buffer, *episodes.flat_transitions())
+        # As many updates per learner as env steps were taken, once the buffer holds enough batches.
+        ready = buffer.size > config.min_buffer_size
+        owed = jnp.where(ready, state.update_debt + generation_steps * config.updates_per_step, 0.0)
+        cycles = jnp.floor(owed / config.policy_delay).astype(jnp.int32)
+        learners, info = portfolio.train(learners, buffer, k_train, cycles, networks, config)
+        update_debt = owed - cycles * config.policy_delay
+        # Recompute the allocation by UCB for the next generation.
+        new_allocation = allocation.sample_allocation(k_alloc, learners.value, learners.count,
+                                                      state.hparams.ucb_c, b)
+    else:
+        cycles, update_debt, new_allocation = jnp.zeros((), jnp.int32), state.update_debt, state.allocation
+
+    gen = state.generation + 1
+    if k and q:
+        # Lamarckian transfer every omega generations: learner actors overwrite the weakest members.
+        migrated, _ = migration.migrate(pop, inherited, learners.actor, config.num_elites)
+        do = gen % config.migration_period == 0
+        pop = jax.tree.map(lambda m, p: jnp.where(do, m, p), migrated, pop)
+
+    # Test the champion and every learner actor without noise.
+    tested = _concat(jax.tree.map(lambda x: x[None], best) if k else None, learners.actor if q else None)
+    scores, _ = champion.test(task, networks, tested, k_test, config.test_episodes)
+    learner_test = scores[1:] if k else scores
+    champion_score = scores[0] if k else jnp.max(scores)
+    champion_actor = best if k else _take(learners.actor, jnp.argmax(scores))
+    improved = champion_score > state.best_score
+    best_actor = jax.tree.map(lambda n, o: jnp.where(improved, n, o), champion_actor, state.best_actor)
+
+    zeros_q = jnp.zeros((q,), jnp.float32)
+    slot_mean = (jax.ops.segment_sum(slot_scores, state.allocation, q) /
+                 jnp.maximum(jnp.bincount(state.allocation, length=q), 1)) if q else zeros_q
+    env_steps = state.env_steps + generation_steps
+    metrics = Metrics(
+        generation=gen, env_steps=env_steps, generation_steps=generation_steps, champion_score=champion_score,
+        pop_max=jnp.max(fitness) if k else jnp.float32(jnp.nan), pop_mean=jnp.mean(fitness) if k else jnp.float32(jnp.nan),
+        fitness=fitness,
+        buffer_size=buffer.size if q else jnp.zeros((), jnp.int32), updates=cycles * config.policy_delay,
+        learner_value=learners.value if q else zeros_q, learner_count=learners.count if q else zeros_q.astype(jnp.int32),
+        learner_share=allocation.allocation_shares(state.allocation, q) if q else zeros_q,
+        learner_test=learner_test if q else zeros_q, learner_rollout_return=slot_mean,
+        critic_loss=info.critic_loss if q else zeros_q, actor_loss=info.actor_loss if q else zeros_q)
+    new_state = state.replace(
+        population=pop, portfolio=learners, buffer=buffer, allocation=new_allocation, key=key, generation=gen,
+        env_steps=env_steps, update_debt=update_debt, best_actor=best_actor,
+        best_score=jnp.maximum(state.best_score, champion_score))
+    return new_state, metrics
+
+
+def run(state: CERLState, config: CERLConfig, task, num_generations: int):
+    """`num_generations` generations in one compiled scan; metrics stacked along a leading axis."""
+    return jax.lax.scan(lambda s, _: generation(s, config, task), state, None, length=num_generations)

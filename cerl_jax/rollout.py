@@ -1,0 +1,92 @@
+"""Batched rollouts (Algorithm 3, Evaluate): many actors, one full episode each, stepped together in one batch."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cerl_jax.networks import Networks
+from cerl_jax.replay import Transition
+
+
+@struct.dataclass
+class Rollout:
+    """Each episode's return and length; with `collect`, every step as a transition of shape (T, N, ...)."""
+
+    returns: jax.Array  # (N,)
+    lengths: jax.Array  # (N,) env steps taken
+    transitions: Transition | None
+    valid: jax.Array | None  # (T, N): the step belongs to a running episode
+
+    @property
+    def env_steps(self):
+        return jnp.sum(self.lengths)
+
+    def flat_transitions(self):
+        """Transitions and validity mask flattened to one leading axis of T * N."""
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), self.transitions)
+        return flat, self.valid.reshape(-1)
+
+
+def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool = True) -> Rollout:
+    """One episode for each of the N stacked `actors`, with Gaussian action noise of std `noise_std` (N,).
+
+    Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination or
+    after `task.max_episode_steps` (truncation); the loop stops as soon as every episode has ended.
+    """
+    num_envs = jax.tree.leaves(actors)[0].shape[0]
+    max_steps = task.max_episode_steps
+    reset_key, noise_key = jax.random.split(key)
+    env_state = jax.vmap(task.reset)(jax.random.split(reset_key, num_envs))
+    noise_std = jnp.broadcast_to(jnp.asarray(noise_std, jnp.float32), (num_envs,))
+    policy = jax.vmap(networks.act)
+
+    if collect:
+        action_shape = (max_steps, num_envs, task.action_size)
+        obs_shape = (max_steps, num_envs, task.obs_size)
+        record = Transition(
+            obs=jnp.zeros(obs_shape, jnp.float32), action=jnp.zeros(action_shape, jnp.float32),
+            reward=jnp.zeros((max_steps, num_envs), jnp.float32), next_obs=jnp.zeros(obs_shape, jnp.float32),
+            terminated=jnp.zeros((max_steps, num_envs), bool), truncated=jnp.zeros((max_steps, num_envs), bool))
+        valid = jnp.zeros((max_steps, num_envs), bool)
+    else:
+        record, valid = None, None
+
+    def cond(carry):
+        t, _, ended, *_ = carry
+        return jnp.logical_and(t < max_steps, jnp.logical_not(jnp.all(ended)))
+
+    def body(carry):
+        t, env_state, ended, returns, lengths, record, valid = carry
+        running = jnp.logical_not(ended)
+        obs = env_state.obs
+        noise = jax.random.normal(jax.random.fold_in(noise_key, t), (num_envs, task.action_size))
+        action = policy(actors, obs) + noise_std[:, None] * noise * networks.half_range
+        action = jnp.clip(action, networks.low, networks.high)
+        next_state = jax.vmap(task.step)(env_state, action)
+        terminated = jnp.logical_and(next_state.done > 0.5, running)
+        truncated = jnp.logical_and(jnp.logical_not(terminated), jnp.logical_and(running, t + 1 >= max_steps))
+        returns = returns + jnp.where(running, next_state.reward, 0.0)
+        lengths = lengths + running.astype(jnp.int32)
+        if collect:
+            step = Transition(obs, action, next_state.reward, next_state.obs, terminated, truncated)
+            record = jax.tree.map(lambda buf, x: buf.at[t].set(x), record, step)
+            valid = valid.at[t].set(running)
+        # An ended episode's state is frozen so that stepping past its end cannot disturb anything.
+        keep = lambda new, old: jnp.where(running.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+        env_state = jax.tree.map(keep, next_state, env_state)
+        ended = ended | terminated | truncated
+        return t + 1, env_state, ended, returns, lengths, record, valid
+
+    carry = (jnp.zeros((), jnp.int32), env_state, jnp.zeros(num_envs, bool), jnp.zeros(num_envs, jnp.float32),
+             jnp.zeros(num_envs, jnp.int32), record, valid)
+    _, _, _, returns, lengths, record, valid = jax.lax.while_loop(cond, body, carry)
+    return Rollout(returns, lengths, record, valid)
+
+
+def evaluate(task, networks: Networks, actors, key, episodes: int):
+    """Mean noise-free return of each of the M stacked actors over `episodes` episodes: shape (M,)."""
+    num_actors = jax.tree.leaves(actors)[0].shape[0]
+    repeated = jax.tree.map(lambda x: jnp.repeat(x, episodes, axis=0), actors)
+    result = run_episodes(task, networks, repeated, key, 0.0, collect=False)
+    return result.returns.reshape(num_actors, episodes).mean(axis=1), result.env_steps

@@ -1,0 +1,57 @@
+"""Sweeps: many seeds and values of shape-preserving hyperparameters trained together by vmapping the run state."""
+from __future__ import annotations
+
+import itertools
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from cerl_jax import cerl
+from cerl_jax.config import CERLConfig
+
+SWEEPABLE = ("ucb_c", "value_alpha", "exploration_noise", "gammas")
+
+
+def grid(config: CERLConfig, seeds: Sequence[int], overrides: Mapping[str, Sequence] | None = None):
+    """Every combination of seed and override values, as a list of dicts (the seed first); validated eagerly."""
+    overrides = dict(overrides or {})
+    for name, values in overrides.items():
+        if name not in SWEEPABLE:
+            raise ValueError(f"cannot sweep {name!r}: only {', '.join(SWEEPABLE)} keep the shapes unchanged")
+        if not values:
+            raise ValueError(f"sweep over {name!r} needs at least one value")
+        for value in values:  # each value must make a valid config
+            config.replace(**{name: tuple(value) if name == "gammas" else value})
+            if name == "gammas" and len(tuple(value)) != config.num_learners:
+                raise ValueError(f"swept gammas {tuple(value)} must have {config.num_learners} entries like "
+                                 f"config.gammas={config.gammas}")
+    if not seeds:
+        raise ValueError("a sweep needs at least one seed")
+    names = list(overrides)
+    return [dict(seed=int(seed), **dict(zip(names, combo)))
+            for seed in seeds for combo in itertools.product(*(overrides[n] for n in names))]
+
+
+def init(config: CERLConfig, task, members: Sequence[Mapping]) -> cerl.CERLState:
+    """Run states for the sweep members (from `grid`), stacked on a leading axis."""
+    base = cerl.Hyperparams.from_config(config)
+    hparams = [base.replace(**{n: jnp.asarray(v, jnp.float32) for n, v in m.items() if n in ("ucb_c", "value_alpha",
+                                                                                           "exploration_noise")})
+               for m in members]
+    gammas = jnp.asarray([m.get("gammas", config.gammas) for m in members], jnp.float32)
+    if config.num_learners == 0:
+        gammas = jnp.zeros((len(members), 0), jnp.float32)
+    keys = jnp.stack([jax.random.PRNGKey(m["seed"]) for m in members])
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *hparams)
+    return jax.vmap(lambda k, h, g: cerl.init(k, config, task, h, g))(keys, stacked, gammas)
+
+
+def generation(states: cerl.CERLState, config: CERLConfig, task):
+    """One generation of every sweep member."""
+    return jax.vmap(lambda s: cerl.generation(s, config, task))(states)
+
+
+def run(states: cerl.CERLState, config: CERLConfig, task, num_generations: int):
+    """`num_generations` generations of every member in one program; metrics shaped (generations, members, ...)."""
+    return jax.lax.scan(lambda s, _: generation(s, config, task), states, None, length=num_generations)

@@ -1,0 +1,53 @@
+"""Brax MuJoCo-style locomotion tasks wrapped as `Task`s (no time limit, no auto-reset)."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.task import Task
+
+DEFAULT_MAX_EPISODE_STEPS = 1000
+
+
+def _as_float32(state):
+    return state.replace(
+        obs=jnp.asarray(state.obs, jnp.float32),
+        reward=jnp.asarray(state.reward, jnp.float32),
+        done=jnp.asarray(state.done, jnp.float32),
+    )
+
+
+def _as_floats(values) -> tuple:
+    """Python floats with the shortest decimal form of each float32 value (so 0.4, not 0.4000000059604645)."""
+    return tuple(float(str(np.float32(x))) for x in values)
+
+
+def make_brax_task(name: str, backend: str, max_episode_steps: int) -> Task:
+    """Builds brax env `name` on `backend` (slow: seconds) with bounds read from its actuators."""
+    from brax import envs as brax_envs
+
+    env = brax_envs.get_environment(name, backend=backend)
+    low, high = np.asarray(env.sys.actuator.ctrl_range, dtype=np.float32).T
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise ValueError(f"brax task {name!r} has unbounded actuators: low={low}, high={high}")
+    low32, high32 = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
+
+    def reset(key: jax.Array):
+        return _as_float32(env.reset(key))
+
+    def step(state, action: jax.Array):
+        return _as_float32(env.step(state, jnp.clip(action, low32, high32)))
+
+    obs_shape = jax.eval_shape(reset, jax.random.PRNGKey(0)).obs.shape
+    return Task(
+        name=name,
+        backend=backend,
+        obs_size=int(obs_shape[-1]),
+        action_size=int(env.action_size),
+        action_low=_as_floats(low),
+        action_high=_as_floats(high),
+        max_episode_steps=max_episode_steps,
+        reset=reset,
+        step=step,
+    )

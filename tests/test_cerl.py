@@ -1,0 +1,136 @@
+"""The whole generation on the tiny task: invariants of Algorithm 2, sweeps equal separate runs, baselines."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from cerl_jax import baselines, cerl, population, sweep
+from cerl_jax.config import CERLConfig
+
+TASK = envs.make("point", max_episode_steps=12)
+CONFIG = CERLConfig(pop_size=5, gammas=(0.9, 0.99), rollout_size=3, hidden_sizes=(8,), batch_size=16,
+                    buffer_capacity=600, learning_starts_batches=2, test_episodes=2, migration_period=2)
+
+
+@functools.lru_cache(maxsize=None)
+def step_fn(config):
+    return jax.jit(lambda s: cerl.generation(s, config, TASK))
+
+
+def leaves_equal(a, b):
+    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+@pytest.fixture(scope="module")
+def trajectory():
+    """States and metrics of five generations from one seed."""
+    state = cerl.init(jax.random.PRNGKey(0), CONFIG, TASK)
+    states, metrics = [state], []
+    for _ in range(5):
+        state, m = step_fn(CONFIG)(state)
+        states.append(state)
+        metrics.append(jax.device_get(m))
+    return states, metrics
+
+
+def test_step_count_and_buffer_grow_by_exactly_the_valid_transitions(trajectory):
+    states, metrics = trajectory
+    total = 0
+    for before, after, m in zip(states, states[1:], metrics):
+        assert 0 < m.generation_steps <= (CONFIG.pop_size + CONFIG.rollout_size) * TASK.max_episode_steps
+        total += int(m.generation_steps)
+        assert int(m.env_steps) == total == int(after.env_steps)
+        expected = min(int(before.buffer.size) + int(m.generation_steps), CONFIG.buffer_capacity)
+        assert int(after.buffer.size) == expected == int(m.buffer_size)
+        assert int(after.buffer.position) == total % CONFIG.buffer_capacity
+
+
+def test_updates_follow_env_steps_once_the_buffer_is_ready(trajectory):
+    states, metrics = trajectory
+    owed = 0.0
+    for before, after, m in zip(states, states[1:], metrics):
+        ready = int(m.buffer_size) > CONFIG.min_buffer_size
+        owed = owed + int(m.generation_steps) if ready else 0.0
+        cycles = int(owed // CONFIG.policy_delay)
+        owed -= cycles * CONFIG.policy_delay
+        assert int(m.updates) == cycles * CONFIG.policy_delay
+        np.testing.assert_array_equal(after.portfolio.steps - before.portfolio.steps, m.updates)
+    assert sum(int(m.updates) for m in metrics) > 0
+
+
+def test_elites_survive_unchanged(trajectory):
+    states, metrics = trajectory
+    e = CONFIG.num_elites
+    for before, after, m in zip(states, states[1:], metrics):
+        elites = population.rank(jnp.asarray(m.fitness))[:e]
+        for slot, member in enumerate(np.asarray(elites)):
+            assert leaves_equal(jax.tree.map(lambda x: x[slot], after.population),
+                                jax.tree.map(lambda x: x[member], before.population))
+
+
+def test_migrated_members_equal_the_learner_actors(trajectory):
+    states, metrics = trajectory
+    for after, m in zip(states[1:], metrics):
+        learners = [jax.tree.map(lambda x: x[i], after.portfolio.actor) for i in range(CONFIG.num_learners)]
+        members = [jax.tree.map(lambda x: x[j], after.population) for j in range(CONFIG.pop_size)]
+        found = [any(leaves_equal(a, p) for p in members[CONFIG.num_elites:]) for a in learners]
+        if int(m.generation) % CONFIG.migration_period == 0:
+            assert all(found)
+
+
+def test_allocation_fills_b_slots_and_learner_statistics_count_rollouts(trajectory):
+    states, metrics = trajectory
+    for before, after, m in zip(states, states[1:], metrics):
+        assert after.allocation.shape == (CONFIG.rollout_size,)
+        assert np.all((after.allocation >= 0) & (after.allocation < CONFIG.num_learners))
+        np.testing.assert_allclose(np.sum(m.learner_share), 1.0, rtol=1e-6)
+        counts = np.bincount(np.asarray(before.allocation), minlength=CONFIG.num_learners)
+        np.testing.assert_array_equal(after.portfolio.count - before.portfolio.count, counts)
+
+
+def test_champion_score_is_tested_and_best_is_tracked(trajectory):
+    states, metrics = trajectory
+    scores = [float(m.champion_score) for m in metrics]
+    assert all(np.isfinite(scores))
+    np.testing.assert_allclose(float(states[-1].best_score), max(scores))
+
+
+def test_sweep_of_two_seeds_equals_separate_runs():
+    members = sweep.grid(CONFIG, seeds=[3, 4], overrides={"ucb_c": [0.0, 5.0]})
+    assert [(m["seed"], m["ucb_c"]) for m in members] == [(3, 0.0), (3, 5.0), (4, 0.0), (4, 5.0)]
+    states = sweep.init(CONFIG, TASK, members)
+    swept, swept_metrics = jax.jit(lambda s: sweep.run(s, CONFIG, TASK, 2))(states)
+    run_alone = jax.jit(lambda s: cerl.run(s, CONFIG, TASK, 2))
+    for i in (0, 3):
+        hp = cerl.Hyperparams.from_config(CONFIG.replace(ucb_c=members[i]["ucb_c"]))
+        alone, alone_metrics = run_alone(cerl.init(jax.random.PRNGKey(members[i]["seed"]), CONFIG, TASK, hp))
+        for a, b in zip(jax.tree.leaves(alone_metrics), jax.tree.leaves(jax.tree.map(lambda x: x[:, i], swept_metrics))):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+        for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(jax.tree.map(lambda x: x[i], swept))):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_sweep_rejects_shape_changing_or_invalid_values():
+    with pytest.raises(ValueError, match="pop_size"):
+        sweep.grid(CONFIG, [0], {"pop_size": [4, 6]})
+    with pytest.raises(ValueError, match="value_alpha"):
+        sweep.grid(CONFIG, [0], {"value_alpha": [0.5, 2.0]})
+    with pytest.raises(ValueError, match="entries"):
+        sweep.grid(CONFIG, [0], {"gammas": [(0.9,)]})
+
+
+@pytest.mark.parametrize("algorithm", ["td3", "ea"])
+def test_baselines_are_configurations_of_the_same_generation(algorithm):
+    config = baselines.configure(algorithm, CONFIG)
+    state = cerl.init(jax.random.PRNGKey(1), config, TASK)
+    state, m = step_fn(config)(state)
+    assert np.isfinite(float(m.champion_score)) and int(m.generation_steps) > 0
+    if algorithm == "td3":
+        assert state.population is None and config.num_learners == 1
+        assert int(m.generation_steps) <= TASK.max_episode_steps  # one learner episode per generation
+    else:
+        assert state.portfolio is None and state.buffer is None
+        assert int(m.generation_steps) <= CONFIG.pop_size * TASK.max_episode_steps

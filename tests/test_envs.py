@@ -1,0 +1,158 @@
+"""Behaviour of `envs`: argument checks, the `point` task, and one real brax task (hopper on mjx)."""
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs import point
+
+
+@pytest.mark.parametrize(
+    "kwargs, expected",
+    [
+        (dict(name="cartpole"), ["humanoid", "hopper", "swimmer", "point"]),
+        (dict(name="hopper", backend="physx"), ["mjx", "generalized", "positional", "spring"]),
+        (dict(name="swimmer", backend="mjx"), ["generalized"]),
+        (dict(name="point", backend="mjx"), ["jax"]),
+        (dict(name="humanoid", max_episode_steps=0), ["max_episode_steps"]),
+        (dict(name="humanoid", max_episode_steps=2.5), ["max_episode_steps"]),
+    ],
+)
+def test_make_rejects_bad_arguments_quickly(kwargs, expected):
+    start = time.perf_counter()
+    with pytest.raises(ValueError) as error:
+        envs.make(**kwargs)
+    assert time.perf_counter() - start < 1.0
+    for word in expected:
+        assert word in str(error.value)
+
+
+def test_registry():
+    assert set(envs.TASK_NAMES) == {"humanoid", "hopper", "walker2d", "halfcheetah", "swimmer", "ant", "point"}
+    assert {"mjx", "generalized", "positional", "spring", "jax"} <= set(envs.BACKENDS)
+
+
+def _seek_goal(state):
+    """Action that lands on the goal, or heads there at the bounds' speed."""
+    wanted = (state.goal - state.position) / point.SPEED
+    return jnp.clip(wanted, jnp.array(point.ACTION_LOW), jnp.array(point.ACTION_HIGH))
+
+
+def _episode_return(task, policy, key, steps):
+    """Return and length of one episode that stops at termination or after `steps` steps."""
+    reset_key, action_key = jax.random.split(key)
+    state = task.reset(reset_key)
+
+    def body(carry, action_key):
+        state, total, alive, length = carry
+        next_state = task.step(state, policy(state, action_key))
+        total = total + alive * next_state.reward
+        length = length + alive
+        alive = alive * (1.0 - next_state.done)
+        return (next_state, total, alive, length), None
+
+    init = (state, jnp.float32(0.0), jnp.float32(1.0), jnp.float32(0.0))
+    (_, total, _, length), _ = jax.lax.scan(body, init, jax.random.split(action_key, steps))
+    return total, length
+
+
+@pytest.fixture(scope="module")
+def point_task():
+    return envs.make("point")
+
+
+def test_point_fields(point_task):
+    task = point_task
+    assert (task.name, task.backend, task.obs_size, task.action_size) == ("point", "jax", 4, 2)
+    assert task.max_episode_steps == 25
+    assert task.action_low == (-0.5, -1.0) and task.action_high == (0.5, 1.0)
+    assert envs.make("point", max_episode_steps=7).max_episode_steps == 7
+
+
+def test_point_reset_is_deterministic_per_key(point_task):
+    first = point_task.reset(jax.random.PRNGKey(3))
+    again = point_task.reset(jax.random.PRNGKey(3))
+    other = point_task.reset(jax.random.PRNGKey(4))
+    np.testing.assert_array_equal(first.obs, again.obs)
+    assert not np.array_equal(first.obs, other.obs)
+    assert first.obs.shape == (4,) and first.obs.dtype == jnp.float32
+    assert first.reward.dtype == jnp.float32 and first.done.dtype == jnp.float32
+    assert float(first.done) == 0.0
+
+
+def test_point_done_only_near_goal(point_task):
+    task = point_task
+    reset = jax.jit(jax.vmap(task.reset))
+    step = jax.jit(jax.vmap(task.step))
+    state = reset(jax.random.split(jax.random.PRNGKey(0), 64))
+    low, high = jnp.array(task.action_low), jnp.array(task.action_high)
+    key = jax.random.PRNGKey(1)
+    for _ in range(25):
+        key, action_key = jax.random.split(key)
+        mix = jax.random.uniform(action_key, (64, 1))
+        random_action = jax.random.uniform(action_key, (64, 2), minval=low, maxval=high)
+        action = jnp.where(mix < 0.5, jax.vmap(_seek_goal)(state), random_action)
+        state = step(state, action)
+        distance = np.linalg.norm(np.asarray(state.goal - state.position), axis=-1)
+        np.testing.assert_array_equal(np.asarray(state.done), (distance < point.GOAL_RADIUS).astype(np.float32))
+        np.testing.assert_allclose(np.asarray(state.reward), -distance, rtol=1e-5, atol=1e-6)
+    assert set(np.unique(np.asarray(state.done))) <= {0.0, 1.0}
+
+
+def test_goal_seeking_terminates_early_and_beats_random(point_task):
+    task = point_task
+    low, high = jnp.array(task.action_low), jnp.array(task.action_high)
+
+    def random_policy(state, key):
+        return jax.random.uniform(key, (2,), minval=low, maxval=high)
+
+    run = lambda policy: jax.jit(jax.vmap(lambda k: _episode_return(task, policy, k, task.max_episode_steps)))
+    keys = jax.random.split(jax.random.PRNGKey(5), 32)
+    seek_return, seek_length = run(lambda state, _: _seek_goal(state))(keys)
+    random_return, _ = run(random_policy)(keys)
+    assert np.all(np.asarray(seek_length) < task.max_episode_steps)
+    assert float(jnp.mean(seek_return)) > float(jnp.mean(random_return)) + 1.0
+
+
+def test_point_vmap_over_8_envs(point_task):
+    keys = jax.random.split(jax.random.PRNGKey(0), 8)
+    state = jax.vmap(point_task.reset)(keys)
+    state = jax.jit(jax.vmap(point_task.step))(state, jnp.ones((8, 2)))
+    assert state.obs.shape == (8, 4) and state.reward.shape == (8,) and state.done.shape == (8,)
+    assert len(set(map(tuple, np.asarray(state.obs).tolist()))) == 8
+
+
+@pytest.fixture(scope="module")
+def hopper():
+    return envs.make("hopper")
+
+
+def test_hopper_sizes_and_bounds(hopper):
+    assert (hopper.name, hopper.backend) == ("hopper", "mjx")
+    assert (hopper.obs_size, hopper.action_size) == (11, 3)
+    assert hopper.max_episode_steps == 1000
+    assert hopper.action_low == (-1.0,) * 3 and hopper.action_high == (1.0,) * 3
+
+
+def test_hopper_vmapped_rollout_is_finite_and_falls(hopper):
+    steps = 150
+
+    def rollout(key):
+        state = jax.vmap(hopper.reset)(jax.random.split(key, 2))
+
+        def body(state, _):
+            state = jax.vmap(hopper.step)(state, jnp.zeros((2, hopper.action_size), jnp.float32))
+            return state, (state.obs, state.reward, state.done)
+
+        return jax.lax.scan(body, state, None, length=steps)
+
+    first, (obs, reward, done) = jax.jit(rollout)(jax.random.PRNGKey(0))
+    assert first.obs.shape == (2, 11) and first.obs.dtype == jnp.float32
+    assert obs.shape == (steps, 2, 11) and reward.shape == (steps, 2) and done.shape == (steps, 2)
+    assert obs.dtype == reward.dtype == done.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(obs))) and np.all(np.isfinite(np.asarray(reward)))
+    assert set(np.unique(np.asarray(done))) <= {0.0, 1.0}
+    assert np.all(np.asarray(done).max(axis=0) == 1.0)  # a passive hopper falls over

@@ -1,0 +1,162 @@
+"""TD3 learner and portfolio: targets and losses against numpy, delays, soft updates, vmap equals separate updates."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cerl_jax import portfolio as pf
+from cerl_jax.config import CERLConfig
+from cerl_jax.networks import make_networks
+from cerl_jax.replay import Transition
+
+OBS, ACT, B = 5, 2, 16
+LOW, HIGH = np.array([-0.4, -1.0]), np.array([0.4, 2.0])
+CONFIG = CERLConfig(hidden_sizes=(8, 6), batch_size=B, buffer_capacity=1000, learning_starts_batches=1)
+NETS = make_networks(ACT, LOW, HIGH, CONFIG.hidden_sizes)
+
+
+def np_mlp(params, x):
+    """Reference forward pass: LayerNorm -> Dense -> ELU per hidden layer, LayerNorm -> Dense out."""
+    p = jax.tree.map(np.asarray, params["params"])
+    layers = sorted(k for k in p if k.startswith("Dense"))
+    norms = sorted(k for k in p if k.startswith("LayerNorm"))
+    x = np.asarray(x, np.float64)
+    for i, (d, n) in enumerate(zip(layers, norms)):
+        mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+        x = (x - mu) / np.sqrt(var + 1e-6) * p[n]["scale"] + p[n]["bias"]
+        x = x @ p[d]["kernel"] + p[d]["bias"]
+        if i < len(layers) - 1:
+            x = np.where(x > 0, x, np.expm1(np.minimum(x, 0)))
+    return x
+
+
+def np_act(params, obs):
+    return LOW + (np.tanh(np_mlp(params, obs)) + 1) / 2 * (HIGH - LOW)
+
+
+def np_q(twin, obs, act, j):
+    return np_mlp(jax.tree.map(lambda x: x[j], twin), np.concatenate([obs, act], -1))[..., 0]
+
+
+def make_batch(key, n=B):
+    ks = jax.random.split(key, 5)
+    return Transition(
+        obs=jax.random.normal(ks[0], (n, OBS)), action=jax.random.uniform(ks[1], (n, ACT), minval=LOW, maxval=HIGH),
+        reward=jax.random.normal(ks[2], (n,)), next_obs=jax.random.normal(ks[3], (n, OBS)),
+        terminated=jax.random.bernoulli(ks[4], 0.3, (n,)), truncated=jax.random.bernoulli(ks[4], 0.2, (n,)))
+
+
+def learner(gamma=0.99, seed=0):
+    return pf.init_learner(jax.random.PRNGKey(seed), gamma, NETS, OBS, CONFIG)
+
+
+def test_actor_outputs_lie_in_bounds_and_match_numpy():
+    st = learner()
+    obs = 10 * jax.random.normal(jax.random.PRNGKey(3), (64, OBS))
+    a = np.asarray(NETS.act(st.actor, obs))
+    assert np.all(a >= LOW - 1e-6) and np.all(a <= HIGH + 1e-6)
+    np.testing.assert_allclose(a, np_act(st.actor, obs), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("bootstrap_truncation", [True, False])
+def test_td3_target_and_critic_loss_match_numpy(bootstrap_truncation):
+    config = CONFIG.replace(bootstrap_truncation=bootstrap_truncation)
+    st, batch, key = learner(0.97), make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
+    y = np.asarray(pf.td3_target(st, batch, key, NETS, config))
+
+    eps = np.clip(0.2 * np.asarray(jax.random.normal(key, batch.action.shape)), -0.5, 0.5) * (HIGH - LOW) / 2
+    a2 = np.clip(np_act(st.target_actor, batch.next_obs) + eps, LOW, HIGH)
+    q2 = np.minimum(np_q(st.target_critic, batch.next_obs, a2, 0), np_q(st.target_critic, batch.next_obs, a2, 1))
+    end = np.asarray(batch.terminated) | (np.asarray(batch.truncated) & (not bootstrap_truncation))
+    y_ref = np.asarray(batch.reward) + 0.97 * (1 - end) * q2
+    np.testing.assert_allclose(y, y_ref, rtol=1e-4, atol=1e-5)
+
+    loss = pf.critic_loss(st.critic, batch, jnp.asarray(y), NETS)
+    loss_ref = sum(np.mean((np_q(st.critic, batch.obs, batch.action, j) - y_ref) ** 2) for j in (0, 1))
+    np.testing.assert_allclose(loss, loss_ref, rtol=1e-4)
+
+    actor_loss = pf.actor_loss(st.actor, st.critic, batch, NETS)
+    np.testing.assert_allclose(actor_loss, -np.mean(np_q(st.critic, batch.obs, np_act(st.actor, batch.obs), 0)),
+                               rtol=1e-4, atol=1e-6)
+
+
+def test_truncated_transitions_bootstrap_only_when_switched_on():
+    st, key = learner(0.9), jax.random.PRNGKey(2)
+    batch = make_batch(jax.random.PRNGKey(1)).replace(terminated=jnp.zeros(B, bool), truncated=jnp.ones(B, bool))
+    y_boot = pf.td3_target(st, batch, key, NETS, CONFIG)
+    y_term = pf.td3_target(st, batch, key, NETS, CONFIG.replace(bootstrap_truncation=False))
+    np.testing.assert_allclose(y_term, batch.reward, rtol=1e-6)
+    assert not np.allclose(y_boot, batch.reward)
+
+
+def test_policy_delay_and_soft_targets():
+    st, batch = learner(), make_batch(jax.random.PRNGKey(1))
+    s1, info1 = pf.td3_update(st, batch, jax.random.PRNGKey(5), NETS, CONFIG)
+    tau = CONFIG.tau
+    assert int(s1.steps) == 1 and float(info1.actor_loss) == 0.0
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(s1.actor), jax.tree.leaves(st.actor)))
+    for t, old, new in zip(*(jax.tree.leaves(x) for x in (s1.target_critic, st.target_critic, s1.critic))):
+        np.testing.assert_allclose(t, (1 - tau) * old + tau * new, rtol=1e-5, atol=1e-7)
+    assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(s1.critic), jax.tree.leaves(st.critic)))
+
+    s2, info2 = pf.td3_update(s1, batch, jax.random.PRNGKey(6), NETS, CONFIG)
+    assert int(s2.steps) == 2 and float(info2.actor_loss) != 0.0
+    assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(s2.actor), jax.tree.leaves(s1.actor)))
+    for t, old, new in zip(*(jax.tree.leaves(x) for x in (s2.target_actor, s1.target_actor, s2.actor))):
+        np.testing.assert_allclose(t, (1 - tau) * old + tau * new, rtol=1e-5, atol=1e-7)
+
+
+def test_actor_step_increases_q():
+    st, batch = learner(), make_batch(jax.random.PRNGKey(1))
+    config = CONFIG.replace(actor_lr=1e-3)
+    before = pf.actor_loss(st.actor, st.critic, batch, NETS)
+    st2, _ = pf.actor_step(st, batch, NETS, config)
+    assert pf.actor_loss(st2.actor, st.critic, batch, NETS) < before
+
+
+def test_cycle_equals_successive_updates():
+    st, key = learner(), jax.random.PRNGKey(9)
+    batches = jax.vmap(make_batch)(jax.random.split(jax.random.PRNGKey(4), CONFIG.policy_delay))
+    cyc, _ = pf.td3_cycle(st, batches, key, NETS, CONFIG)
+    seq = st
+    for i, k in enumerate(jax.random.split(key, CONFIG.policy_delay)):
+        seq, _ = pf.td3_update(seq, jax.tree.map(lambda x: x[i], batches), k, NETS, CONFIG)
+    for a, b in zip(jax.tree.leaves(cyc), jax.tree.leaves(seq)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_vmapped_portfolio_equals_separate_updates():
+    gammas = (0.0, 0.9, 0.99, 1.0)
+    port = pf.init_portfolio(jax.random.PRNGKey(0), NETS, OBS, CONFIG, gammas)
+    np.testing.assert_allclose(port.gamma, gammas)
+    batches = jax.vmap(make_batch)(jax.random.split(jax.random.PRNGKey(1), 4))
+    keys = jax.random.split(jax.random.PRNGKey(2), 4)
+    update = jax.jit(lambda p, b, k: pf.portfolio_update(p, b, k, NETS, CONFIG))
+    for _ in range(2):  # second call includes the delayed actor step
+        new, info = update(port, batches, keys)
+        for i in range(4):
+            one = jax.tree.map(lambda x: x[i], port)
+            sep, sep_info = pf.td3_update(one, jax.tree.map(lambda x: x[i], batches), keys[i], NETS, CONFIG)
+            for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[i], new)), jax.tree.leaves(sep)):
+                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(info.critic_loss[i], sep_info.critic_loss, rtol=1e-5)
+        port = new
+    # different gammas really give different learners
+    assert not np.allclose(jax.tree.leaves(port.critic)[0][0], jax.tree.leaves(port.critic)[0][3])
+
+
+def test_train_runs_traced_number_of_cycles_and_vmaps_over_seeds():
+    from cerl_jax import replay
+    buf = replay.init(jax.tree.map(lambda x: x[0], make_batch(jax.random.PRNGKey(0), 1)), 100)
+    buf = replay.add(buf, make_batch(jax.random.PRNGKey(1), 64), jnp.ones(64, bool))
+    port = pf.init_portfolio(jax.random.PRNGKey(0), NETS, OBS, CONFIG, (0.9, 0.99))
+    run = jax.jit(lambda p, k, n: pf.train(p, buf, k, n, NETS, CONFIG)[0])
+    for n in (0, 3):
+        out = run(port, jax.random.PRNGKey(3), n)
+        np.testing.assert_array_equal(out.steps, [n * CONFIG.policy_delay] * 2)
+    seeds = jax.vmap(lambda k: pf.init_portfolio(k, NETS, OBS, CONFIG, (0.9, 0.99)))(jax.random.split(jax.random.PRNGKey(7), 3))
+    keys = jax.random.split(jax.random.PRNGKey(8), 3)
+    swept = jax.jit(jax.vmap(lambda p, k: pf.train(p, buf, k, 2, NETS, CONFIG)[0]))(seeds, keys)
+    one = run(jax.tree.map(lambda x: x[1], seeds), keys[1], 2)
+    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[1], swept)), jax.tree.leaves(one)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
