@@ -39,6 +39,7 @@ class CERLState:
     generation: jax.Array  # generations completed
     env_steps: jax.Array  # env steps of all training rollouts so far (test episodes not counted)
     update_debt: jax.Array  # learner updates owed but not yet run (a cycle runs policy_delay of them)
+    champion: Any  # the fittest member of the last generation (before any, a random actor)
     best_actor: Any  # parameters of the best champion tested so far
     best_score: jax.Array
 
@@ -50,7 +51,8 @@ class Metrics:
     generation: jax.Array
     env_steps: jax.Array
     generation_steps: jax.Array
-    champion_score: jax.Array
+    champion_score: jax.Array  # mean test return of the champion tested this generation
+    champion_steps: jax.Array  # env steps when that champion was selected (its x-axis in plots)
     pop_max: jax.Array
     pop_mean: jax.Array
     fitness: jax.Array  # (k,) fitness of each member evaluated this generation
@@ -81,6 +83,7 @@ def init(key, config: CERLConfig, task, hparams: Hyperparams | None = None, gamm
     """Algorithm 2, lines 1-6: portfolio, uniform allocation, population and an empty shared buffer."""
     networks = task_networks(task, config)
     pop_key, learner_key, best_key, run_key = jax.random.split(key, 4)
+    first = networks.init_actor(best_key, task.obs_size)
     pop = None
     if config.pop_size:
         keys = jax.random.split(pop_key, config.pop_size)
@@ -92,9 +95,9 @@ def init(key, config: CERLConfig, task, hparams: Hyperparams | None = None, gamm
     return CERLState(
         population=pop, portfolio=learners, buffer=buffer,
         allocation=allocation.initial_allocation(config.num_learners, config.rollout_size),
-        hparams=Hyperparams.from_config(config) if hparams is None else hparams, key=key,
+        hparams=Hyperparams.from_config(config) if hparams is None else hparams, key=run_key,
         generation=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
-        update_debt=jnp.zeros((), jnp.float32), best_actor=networks.init_actor(best_key, task.obs_size),
+        update_debt=jnp.zeros((), jnp.float32), champion=first, best_actor=jax.tree.map(jnp.copy, first),
         best_score=jnp.full((), -jnp.inf, jnp.float32))
 
 
@@ -107,25 +110,48 @@ def _take(tree, index):
     return jax.tree.map(lambda x: x[index], tree)
 
 
+def _tested_actors(champion_actor, learners, config: CERLConfig):
+    """The actors tested without noise: the champion (with a population), then every learner actor."""
+    champ = jax.tree.map(lambda x: x[None], champion_actor) if config.pop_size else None
+    return _concat(champ, learners.actor if config.num_learners else None)
+
+
+def _split_test_scores(scores, config: CERLConfig):
+    """(champion score, learner scores): without a population the champion is the best learner."""
+    if config.pop_size:
+        return scores[0], scores[1:]
+    return jnp.max(scores), scores
+
+
 def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, Metrics]:
     """One generation of Algorithm 2, jit-compilable; `config` and `task` are static."""
     networks = task_networks(task, config)
-    k, q, b = config.pop_size, config.num_learners, config.rollout_size
+    k, q, b, n_test = config.pop_size, config.num_learners, config.rollout_size, config.test_episodes
     key, k_roll, k_evo, k_train, k_alloc, k_test = jax.random.split(state.key, 6)
     learners, pop, buffer = state.portfolio, state.population, state.buffer
 
-    # Evaluate the population (no noise) and run the b learner rollouts (noise sigma) together in one batch.
-    learner_actors = _take(learners.actor, state.allocation) if b else None
+    # Evaluate the population (no noise) and run the b learner rollouts (noise sigma) together in one batch;
+    # with concurrent_test the last champion and the learners' test episodes step in the same batch.
+    actors = _concat(pop, _take(learners.actor, state.allocation) if b else None)
     noise = jnp.concatenate([jnp.zeros(k), jnp.full(b, state.hparams.exploration_noise)])
-    episodes = rollout.run_episodes(task, networks, _concat(pop, learner_actors), k_roll, noise,
-                                    collect=q > 0)
-    fitness, slot_scores = episodes.returns[:k], episodes.returns[k:]
-    generation_steps = episodes.env_steps
+    if config.concurrent_test:
+        tested = _tested_actors(state.champion, learners, config)
+        n_tested = jax.tree.leaves(tested)[0].shape[0]
+        actors = _concat(actors, rollout.repeat_actors(tested, n_test))
+        noise = jnp.concatenate([noise, jnp.zeros(n_tested * n_test)])
+    episodes = rollout.run_episodes(task, networks, actors, k_roll, noise, collect=(k + b) if q else False)
+    fitness, slot_scores = episodes.returns[:k], episodes.returns[k:k + b]
+    generation_steps = jnp.sum(episodes.lengths[:k + b])
+    if config.concurrent_test:
+        scores = episodes.returns[k + b:].reshape(n_tested, n_test).mean(axis=1)
+        tested_at = state.env_steps
 
     # Rank, keep elites, select, cross over, mutate.
     if k:
-        best = champion.select(pop, fitness)
+        champion_actor = champion.select(pop, fitness)
         pop, inherited = population.evolve(k_evo, pop, fitness, config)
+    else:
+        champion_actor = state.champion
 
     if q:
         # Each learner's value and rollout count from its noisy rollouts.
@@ -147,37 +173,42 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
         cycles, update_debt, new_allocation = jnp.zeros((), jnp.int32), state.update_debt, state.allocation
 
     gen = state.generation + 1
+    env_steps = state.env_steps + generation_steps
     if k and q:
         # Lamarckian transfer every omega generations: learner actors overwrite the weakest members.
         migrated, _ = migration.migrate(pop, inherited, learners.actor, config.num_elites)
         do = gen % config.migration_period == 0
         pop = jax.tree.map(lambda m, p: jnp.where(do, m, p), migrated, pop)
 
-    # Test the champion and every learner actor without noise.
-    tested = _concat(jax.tree.map(lambda x: x[None], best) if k else None, learners.actor if q else None)
-    scores, _ = champion.test(task, networks, tested, k_test, config.test_episodes)
-    learner_test = scores[1:] if k else scores
-    champion_score = scores[0] if k else jnp.max(scores)
-    champion_actor = best if k else _take(learners.actor, jnp.argmax(scores))
+    if not config.concurrent_test:
+        # Test this generation's champion and the updated learner actors without noise.
+        scores, _ = champion.test(task, networks, _tested_actors(champion_actor, learners, config), k_test, n_test)
+        tested_at = env_steps
+    champion_score, learner_test = _split_test_scores(scores, config)
+    if k:
+        tested_champion = state.champion if config.concurrent_test else champion_actor
+    else:
+        tested_learners = state.portfolio.actor if config.concurrent_test else learners.actor
+        tested_champion = _take(tested_learners, jnp.argmax(learner_test))
     improved = champion_score > state.best_score
-    best_actor = jax.tree.map(lambda n, o: jnp.where(improved, n, o), champion_actor, state.best_actor)
+    best_actor = jax.tree.map(lambda n, o: jnp.where(improved, n, o), tested_champion, state.best_actor)
 
     zeros_q = jnp.zeros((q,), jnp.float32)
     slot_mean = (jax.ops.segment_sum(slot_scores, state.allocation, q) /
                  jnp.maximum(jnp.bincount(state.allocation, length=q), 1)) if q else zeros_q
-    env_steps = state.env_steps + generation_steps
+    nan = jnp.float32(jnp.nan)
     metrics = Metrics(
         generation=gen, env_steps=env_steps, generation_steps=generation_steps, champion_score=champion_score,
-        pop_max=jnp.max(fitness) if k else jnp.float32(jnp.nan), pop_mean=jnp.mean(fitness) if k else jnp.float32(jnp.nan),
-        fitness=fitness,
-        buffer_size=buffer.size if q else jnp.zeros((), jnp.int32), updates=cycles * config.policy_delay,
-        learner_value=learners.value if q else zeros_q, learner_count=learners.count if q else zeros_q.astype(jnp.int32),
+        champion_steps=tested_at, pop_max=jnp.max(fitness) if k else nan, pop_mean=jnp.mean(fitness) if k else nan,
+        fitness=fitness, buffer_size=buffer.size if q else jnp.zeros((), jnp.int32),
+        updates=cycles * config.policy_delay, learner_value=learners.value if q else zeros_q,
+        learner_count=learners.count if q else zeros_q.astype(jnp.int32),
         learner_share=allocation.allocation_shares(state.allocation, q) if q else zeros_q,
         learner_test=learner_test if q else zeros_q, learner_rollout_return=slot_mean,
         critic_loss=info.critic_loss if q else zeros_q, actor_loss=info.actor_loss if q else zeros_q)
     new_state = state.replace(
         population=pop, portfolio=learners, buffer=buffer, allocation=new_allocation, key=key, generation=gen,
-        env_steps=env_steps, update_debt=update_debt, best_actor=best_actor,
+        env_steps=env_steps, update_debt=update_debt, champion=champion_actor, best_actor=best_actor,
         best_score=jnp.maximum(state.best_score, champion_score))
     return new_state, metrics
 

@@ -59,6 +59,9 @@ class CERLConfig:
 
     # Evaluation.
     test_episodes: int = 10  # champion (and learner) test episodes, without noise
+    # True: the previous generation's champion and the learners are tested in the same batch as this
+    # generation's rollouts (as the original's parallel test workers); False: a separate test after learning.
+    concurrent_test: bool = True
     max_episode_steps: int = 1000
 
     def __post_init__(self):
@@ -135,6 +138,8 @@ class CERLConfig:
             _fail("hidden_sizes", self.hidden_sizes, "must be a non-empty tuple of positive layer widths")
         if not isinstance(self.bootstrap_truncation, bool):
             _fail("bootstrap_truncation", self.bootstrap_truncation, "must be True or False")
+        if not isinstance(self.concurrent_test, bool):
+            _fail("concurrent_test", self.concurrent_test, "must be True or False")
         if self.action_squash not in ACTION_SQUASHES:
             _fail("action_squash", self.action_squash, f"must be one of {ACTION_SQUASHES}")
         number("updates_per_step", 0.0, allowed="must be >= 0")

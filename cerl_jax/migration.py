@@ -9,6 +9,8 @@ def migrate(pop_params, inherited_fitness, learner_actors, num_protected: int):
     """Copy the q stacked learner actors over the q lowest-fitness members of slots [num_protected, k) (NaN
     lowest); returns (population, replaced indices). The original replaced random non-selected members instead."""
     k = jnp.shape(inherited_fitness)[0]
+    if {leaf.shape[0] for leaf in jax.tree.leaves(pop_params)} != {k}:
+        raise ValueError(f"every population leaf must have a leading axis of {k}, the length of inherited_fitness")
     q = {leaf.shape[0] for leaf in jax.tree.leaves(learner_actors)}
     if len(q) != 1:
         raise ValueError(f"learner actors have differing leading axes {sorted(q)}")

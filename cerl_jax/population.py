@@ -1,4 +1,7 @@
-"""Evolution of a stacked actor population (Algorithms 2 and 4): ranking, tournaments, crossover, mutation."""
+"""Evolution of a stacked actor population (Algorithms 2 and 4): ranking, tournaments, crossover, mutation.
+
+Each random function draws a single block of uint32 bits from its key and slices it, which keeps compiled
+programs small."""
 from __future__ import annotations
 
 import math
@@ -13,11 +16,32 @@ from cerl_jax.config import CERLConfig
 NORMAL, SUPER, RESET = 0, 1, 2  # kinds of a mutation draw
 
 
+# ---- helpers ----
+
 def _nan_as_worst(fitness):
     fitness = jnp.asarray(fitness)
     if jnp.issubdtype(fitness.dtype, jnp.inexact):
         return jnp.where(jnp.isnan(fitness), -jnp.inf, fitness)
     return fitness
+
+
+def _bits(key, shape):
+    """uint32 bits of the given shape, drawn flat (which compiles faster on CPU than a multi-axis draw)."""
+    return jax.random.bits(key, (math.prod(shape),)).reshape(shape)
+
+
+def _below(bits, bound):
+    """Integers uniform in [0, bound) from uint32 bits (relative bias under bound / 2**32)."""
+    return (bits % jnp.asarray(bound).astype(jnp.uint32)).astype(jnp.int32)
+
+
+def _unit_interval(bits):
+    """Floats uniform on the open interval (0, 1), from the top 24 bits."""
+    return ((bits >> 8).astype(jnp.float32) + 0.5) * (2.0 ** -24)
+
+
+def _standard_normal(bits, dtype):
+    return (np.float32(np.sqrt(2.0)) * jax.lax.erf_inv(2 * _unit_interval(bits) - 1)).astype(dtype)
 
 
 def _stack(tree):
@@ -32,29 +56,45 @@ def _per_member(mask, leaf):
     return mask.reshape(mask.shape + (1,) * (leaf.ndim - 1))
 
 
+# ---- ranking and selection ----
+
 def rank(fitness):
     """Algorithm 2's ranking: member indices best first (descending fitness, ties in index order, NaN worst)."""
     return jnp.argsort(-_nan_as_worst(fitness), stable=True).astype(jnp.int32)
 
 
+def _tournament(bits, fitness):
+    fitness = _nan_as_worst(fitness)
+    candidates = _below(bits, fitness.shape[0])
+    best = jnp.argmax(fitness[candidates], axis=1)
+    return jnp.take_along_axis(candidates, best[:, None], axis=1)[:, 0]
+
+
 def tournament_select(key, fitness, num: int, tournament_size: int):
     """`num` winners, each the fittest of `tournament_size` members drawn with replacement (the original used 3)."""
-    fitness = _nan_as_worst(fitness)
-    candidates = jax.random.randint(key, (num, tournament_size), 0, fitness.shape[0])
-    best = jnp.argmax(fitness[candidates], axis=1)
-    return jnp.take_along_axis(candidates, best[:, None], axis=1)[:, 0].astype(jnp.int32)
+    return _tournament(_bits(key, (num, tournament_size)), fitness)
 
 
-def crossover_stacked(key, parents_a, parents_b):
-    """Single-point crossover of m stacked parent pairs at once (one batch of random cuts)."""
+# ---- crossover ----
+
+def _crossover_units(tree):
+    return [leaf.shape[-1] if leaf.ndim > 1 else 1 for leaf in jax.tree.leaves(tree)]
+
+
+def _crossover(bits, parents_a, parents_b):
     leaves_a, treedef = jax.tree.flatten(parents_a)
     leaves_b = treedef.flatten_up_to(parents_b)
-    num = leaves_a[0].shape[0]
-    units = [a.shape[-1] if a.ndim > 1 else 1 for a in leaves_a]
-    cuts = jax.random.randint(key, (num, len(units)), 1, np.maximum(units, 2))
+    units = _crossover_units(parents_a)
+    cuts = 1 + _below(bits, np.maximum(units, 2) - 1)  # (m, leaves), uniform in [1, n-1]
     children = [a if n < 2 else jnp.where(jnp.arange(n) < _per_member(cuts[:, i], a), a, b)
                 for i, (a, b, n) in enumerate(zip(leaves_a, leaves_b, units))]
     return jax.tree.unflatten(treedef, children)
+
+
+def crossover_stacked(key, parents_a, parents_b):
+    """`single_point_crossover` of m stacked parent pairs (leaves (m, ...)) at once."""
+    num = jax.tree.leaves(parents_a)[0].shape[0]
+    return _crossover(_bits(key, (num, len(_crossover_units(parents_a)))), parents_a, parents_b)
 
 
 def single_point_crossover(key, parent_a, parent_b):
@@ -62,6 +102,8 @@ def single_point_crossover(key, parent_a, parent_b):
     The original code swapped random rows between parents; the paper specifies single-point crossover."""
     return _unstack(crossover_stacked(key, _stack(parent_a), _stack(parent_b)))
 
+
+# ---- mutation ----
 
 class MutationDraws(NamedTuple):
     """Random draws of Algorithm 4 for one matrix: flat entry, kind (NORMAL/SUPER/RESET), N(0,1) noise, reset value."""
@@ -77,15 +119,13 @@ def num_mutation_draws(size: int, mut_frac: float) -> int:
     return int(math.floor(mut_frac * size + 1e-9))
 
 
-def _draw(key, bounds, config: CERLConfig, dtype) -> MutationDraws:
-    total = len(bounds)
-    k_index, k_uniform, k_normal = jax.random.split(key, 3)
-    index = jax.random.randint(k_index, (total,), 0, np.asarray(bounds, np.int32))
-    probs = np.array([[config.super_mut_prob], [config.reset_mut_prob]])
-    is_super, is_reset = jax.random.uniform(k_uniform, (2, total)) < probs
+def _draws(bits, bounds, config: CERLConfig, dtype) -> MutationDraws:
+    """Draws from bits of shape (5, len(bounds)); draw t picks an entry below bounds[t]."""
+    is_super = _unit_interval(bits[1]) < config.super_mut_prob
+    is_reset = _unit_interval(bits[2]) < config.reset_mut_prob  # Algorithm 4's elif: a second, independent draw
     kind = jnp.where(is_super, SUPER, jnp.where(is_reset, RESET, NORMAL)).astype(jnp.int32)
-    noise, reset_value = jax.random.normal(k_normal, (2, total), dtype)
-    return MutationDraws(index, kind, noise, reset_value)
+    return MutationDraws(_below(bits[0], np.asarray(bounds, np.uint32)), kind,
+                         _standard_normal(bits[3], dtype), _standard_normal(bits[4], dtype))
 
 
 def _blocks(draws: MutationDraws, lengths):
@@ -94,10 +134,10 @@ def _blocks(draws: MutationDraws, lengths):
 
 
 def draw_mutations(key, sizes, config: CERLConfig, dtype=jnp.float32):
-    """Draws of floor(mut_frac*size) iterations for each matrix size, in one batch; a reset needs a second
-    uniform draw after no super-mutation (Algorithm 4's elif)."""
+    """The draws `mutate` makes for matrices of the given sizes: floor(mut_frac*size) iterations each."""
     counts = [num_mutation_draws(size, config.mut_frac) for size in sizes]
-    return _blocks(_draw(key, np.repeat(sizes, counts), config, dtype), counts)
+    bits = _bits(key, (5, sum(counts)))
+    return _blocks(_draws(bits, np.repeat(sizes, counts), config, dtype), counts)
 
 
 def mutation_factors(draws: MutationDraws, config: CERLConfig):
@@ -125,21 +165,37 @@ def apply_mutations(matrix, draws: MutationDraws, config: CERLConfig):
     return jnp.clip(start * product, -limit, limit).reshape(matrix.shape)
 
 
-def mutate_stacked(key, stacked_params, config: CERLConfig):
-    """`mutate` on each of m stacked actors (leaves (m, ...)), all draws in one batch; equals `mutate` when m = 1."""
-    leaves, treedef = jax.tree.flatten(stacked_params)
+def _mutation_layout(stacked_params, config: CERLConfig):
+    """Positions of the matrix leaves of stacked actors, each matrix's size and draws per member, and m."""
+    leaves = jax.tree.leaves(stacked_params)
     matrices = [i for i, leaf in enumerate(leaves) if leaf.ndim == 3]
+    sizes = [math.prod(leaves[i].shape[1:]) for i in matrices]
+    counts = [num_mutation_draws(size, config.mut_frac) for size in sizes]
+    return matrices, sizes, counts, leaves[matrices[0]].shape[0] if matrices else 0
+
+
+def _num_mutation_bits(stacked_params, config: CERLConfig) -> int:
+    _, _, counts, num = _mutation_layout(stacked_params, config)
+    return 5 * num * sum(counts)
+
+
+def _mutate(bits, stacked_params, config: CERLConfig):
+    leaves, treedef = jax.tree.flatten(stacked_params)
+    matrices, sizes, counts, num = _mutation_layout(stacked_params, config)
     if not matrices:
         return stacked_params
-    num = leaves[matrices[0]].shape[0]
-    sizes = [leaves[i][0].size for i in matrices]
-    counts = [num_mutation_draws(size, config.mut_frac) for size in sizes]
     dtype = jnp.result_type(*(leaves[i] for i in matrices))
-    draws = _draw(key, np.repeat(sizes, np.multiply(counts, num)), config, dtype)
-    for i, size, count, block in zip(matrices, sizes, counts, _blocks(draws, np.multiply(counts, num))):
+    per_leaf = np.multiply(counts, num)  # leaf-major: all members' draws for one matrix are contiguous
+    draws = _draws(bits.reshape(5, bits.shape[0] // 5), np.repeat(sizes, per_leaf), config, dtype)
+    for i, size, count, block in zip(matrices, sizes, counts, _blocks(draws, per_leaf)):
         offsets = np.repeat(np.arange(num) * size, count)  # member j's draws address its own entries
         leaves[i] = apply_mutations(leaves[i], block._replace(index=block.index + offsets), config)
     return jax.tree.unflatten(treedef, leaves)
+
+
+def mutate_stacked(key, stacked_params, config: CERLConfig):
+    """`mutate` on each of m stacked actors (leaves (m, ...)) at once; equals `mutate` when m = 1."""
+    return _mutate(_bits(key, (_num_mutation_bits(stacked_params, config),)), stacked_params, config)
 
 
 def mutate(key, params, config: CERLConfig):
@@ -148,35 +204,39 @@ def mutate(key, params, config: CERLConfig):
     return _unstack(mutate_stacked(key, _stack(params), config))
 
 
+# ---- one generation ----
+
 class BreedingPlan(NamedTuple):
-    """Who fills each slot: elites, then per non-elite slot its S parent, crossover flag and elite partner."""
+    """Discrete choices of a generation: elites, then per non-elite slot its S parent, whether it is a crossover
+    child (and of which elite), and whether it is mutated."""
 
     elites: jax.Array  # (e,) member indices, best first
     parent: jax.Array  # (k-e,) tournament winner, or the S member a crossover child descends from
     is_crossover: jax.Array  # (k-e,) bool: the slot's winner repeated an earlier one
     elite_partner: jax.Array  # (k-e,) member index of the elite a crossover child takes its prefix from
+    mutate: jax.Array  # (k-e,) bool, true with probability mut_prob
 
 
 def plan_generation(key, fitness, config: CERLConfig) -> BreedingPlan:
-    """Elites by rank; k-e tournament winners, each repeat replaced by a child of a random elite and a random
-    distinct winner (S read as a set); the original's tournament of size 3 is config.tournament_size."""
-    num, e = config.pop_size - config.num_elites, config.num_elites
-    k_tour, k_elite, k_partner = jax.random.split(key, 3)
-    winners = tournament_select(k_tour, fitness, num, config.tournament_size)
+    """Elites by rank; k-e tournament winners (a repeat becomes a child of a random elite and a random distinct
+    winner: S read as a set), each mutated with prob mut_prob; the original's tournament size 3 is configurable."""
+    num, e, size = config.pop_size - config.num_elites, config.num_elites, config.tournament_size
+    bits = _bits(key, (num, size + 3))
+    winners = _tournament(bits[:, :size], fitness)
     earlier = jnp.arange(num)[None, :] < jnp.arange(num)[:, None]
     is_repeat = jnp.any(earlier & (winners[None, :] == winners[:, None]), axis=1)
-    partner_slot = jax.random.categorical(k_partner, jnp.where(is_repeat, -jnp.inf, 0.0), shape=(num,))
+    distinct_rank = jnp.cumsum(~is_repeat) - 1  # j at the slot of the j-th distinct winner
+    chosen = _below(bits[:, size], distinct_rank[-1] + 1)
+    partner_slot = jnp.argmax(~is_repeat & (distinct_rank == chosen[:, None]), axis=1)
     elites = rank(fitness)[:e]
-    elite_partner = elites[jax.random.randint(k_elite, (num,), 0, e)]
-    parent = jnp.where(is_repeat, winners[partner_slot], winners)
-    return BreedingPlan(elites, parent.astype(jnp.int32), is_repeat, elite_partner)
+    return BreedingPlan(elites=elites, parent=jnp.where(is_repeat, winners[partner_slot], winners),
+                        is_crossover=is_repeat, elite_partner=elites[_below(bits[:, size + 1], e)],
+                        mutate=_unit_interval(bits[:, size + 2]) < config.mut_prob)
 
 
 def breed(key, pop_params, fitness, plan: BreedingPlan, config: CERLConfig):
-    """New population and inherited fitness from a plan; each non-elite is mutated with prob mut_prob, elites never."""
-    num = plan.parent.shape[0]
-    k_cross, k_gate, k_mut = jax.random.split(key, 3)
-
+    """New population and inherited fitness from a plan: copies or crossover children, mutated where the plan says
+    (elites never)."""
     def take(idx):
         return jax.tree.map(lambda leaf: leaf[idx], pop_params)
 
@@ -184,9 +244,11 @@ def breed(key, pop_params, fitness, plan: BreedingPlan, config: CERLConfig):
         return jax.tree.map(lambda x, y: jnp.where(_per_member(mask, x), x, y), if_true, if_false)
 
     copies = take(plan.parent)
-    offspring = select(plan.is_crossover, crossover_stacked(k_cross, take(plan.elite_partner), copies), copies)
-    gate = jax.random.uniform(k_gate, (num,)) < config.mut_prob
-    offspring = select(gate, mutate_stacked(k_mut, offspring, config), offspring)
+    num_cross = plan.parent.shape[0] * len(_crossover_units(copies))
+    bits = _bits(key, (num_cross + _num_mutation_bits(copies, config),))
+    children = _crossover(bits[:num_cross].reshape(plan.parent.shape[0], -1), take(plan.elite_partner), copies)
+    offspring = select(plan.is_crossover, children, copies)
+    offspring = select(plan.mutate, _mutate(bits[num_cross:], offspring, config), offspring)
     new_pop = jax.tree.map(lambda elite, rest: jnp.concatenate([elite, rest]), take(plan.elites), offspring)
     return new_pop, jnp.concatenate([fitness[plan.elites], fitness[plan.parent]])
 

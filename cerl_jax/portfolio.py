@@ -49,8 +49,9 @@ def init_learner(key, gamma, networks: Networks, obs_size: int, config: CERLConf
     actor = networks.init_actor(actor_key, obs_size)
     critic = networks.init_twin_critic(critic_key, obs_size, len(networks.action_low))
     actor_tx, critic_tx = optimisers(config)
+    copy = lambda tree: jax.tree.map(jnp.copy, tree)  # distinct buffers, so the state can be donated
     return LearnerState(
-        actor=actor, critic=critic, target_actor=actor, target_critic=critic,
+        actor=actor, critic=critic, target_actor=copy(actor), target_critic=copy(critic),
         actor_opt=actor_tx.init(actor), critic_opt=critic_tx.init(critic),
         steps=jnp.zeros((), jnp.int32), gamma=jnp.asarray(gamma, jnp.float32),
         value=jnp.zeros((), jnp.float32), count=jnp.zeros((), jnp.int32))

@@ -28,13 +28,16 @@ class Rollout:
         return flat, self.valid.reshape(-1)
 
 
-def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool = True) -> Rollout:
+def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool | int = True) -> Rollout:
     """One episode for each of the N stacked `actors`, with Gaussian action noise of std `noise_std` (N,).
 
     Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination or
-    after `task.max_episode_steps` (truncation); the loop stops as soon as every episode has ended.
+    after `task.max_episode_steps` (truncation); the loop stops as soon as every episode has ended. `collect`
+    records the transitions of every env (True), of none (False) or of the first `collect` envs (an int).
     """
     num_envs = jax.tree.leaves(actors)[0].shape[0]
+    num_record = num_envs if collect is True else int(collect)
+    collect = num_record > 0
     max_steps = task.max_episode_steps
     reset_key, noise_key = jax.random.split(key)
     env_state = jax.vmap(task.reset)(jax.random.split(reset_key, num_envs))
@@ -42,13 +45,13 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
     policy = jax.vmap(networks.act)
 
     if collect:
-        action_shape = (max_steps, num_envs, task.action_size)
-        obs_shape = (max_steps, num_envs, task.obs_size)
+        action_shape = (max_steps, num_record, task.action_size)
+        obs_shape = (max_steps, num_record, task.obs_size)
         record = Transition(
             obs=jnp.zeros(obs_shape, jnp.float32), action=jnp.zeros(action_shape, jnp.float32),
-            reward=jnp.zeros((max_steps, num_envs), jnp.float32), next_obs=jnp.zeros(obs_shape, jnp.float32),
-            terminated=jnp.zeros((max_steps, num_envs), bool), truncated=jnp.zeros((max_steps, num_envs), bool))
-        valid = jnp.zeros((max_steps, num_envs), bool)
+            reward=jnp.zeros((max_steps, num_record), jnp.float32), next_obs=jnp.zeros(obs_shape, jnp.float32),
+            terminated=jnp.zeros((max_steps, num_record), bool), truncated=jnp.zeros((max_steps, num_record), bool))
+        valid = jnp.zeros((max_steps, num_record), bool)
     else:
         record, valid = None, None
 
@@ -70,13 +73,11 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
         lengths = lengths + running.astype(jnp.int32)
         if collect:
             step = Transition(obs, action, next_state.reward, next_state.obs, terminated, truncated)
-            record = jax.tree.map(lambda buf, x: buf.at[t].set(x), record, step)
-            valid = valid.at[t].set(running)
-        # An ended episode's state is frozen so that stepping past its end cannot disturb anything.
-        keep = lambda new, old: jnp.where(running.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
-        env_state = jax.tree.map(keep, next_state, env_state)
+            record = jax.tree.map(lambda buf, x: buf.at[t].set(x[:num_record]), record, step)
+            valid = valid.at[t].set(running[:num_record])
+        # Ended episodes keep stepping in the batch, but nothing they do is counted or recorded.
         ended = ended | terminated | truncated
-        return t + 1, env_state, ended, returns, lengths, record, valid
+        return t + 1, next_state, ended, returns, lengths, record, valid
 
     carry = (jnp.zeros((), jnp.int32), env_state, jnp.zeros(num_envs, bool), jnp.zeros(num_envs, jnp.float32),
              jnp.zeros(num_envs, jnp.int32), record, valid)
@@ -84,9 +85,13 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
     return Rollout(returns, lengths, record, valid)
 
 
+def repeat_actors(actors, episodes: int):
+    """Each stacked actor repeated `episodes` times along the leading axis (actor-major)."""
+    return jax.tree.map(lambda x: jnp.repeat(x, episodes, axis=0), actors)
+
+
 def evaluate(task, networks: Networks, actors, key, episodes: int):
     """Mean noise-free return of each of the M stacked actors over `episodes` episodes: shape (M,)."""
     num_actors = jax.tree.leaves(actors)[0].shape[0]
-    repeated = jax.tree.map(lambda x: jnp.repeat(x, episodes, axis=0), actors)
-    result = run_episodes(task, networks, repeated, key, 0.0, collect=False)
+    result = run_episodes(task, networks, repeat_actors(actors, episodes), key, 0.0, collect=False)
     return result.returns.reshape(num_actors, episodes).mean(axis=1), result.env_steps

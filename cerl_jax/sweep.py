@@ -44,7 +44,7 @@ def init(config: CERLConfig, task, members: Sequence[Mapping]) -> cerl.CERLState
         gammas = jnp.zeros((len(members), 0), jnp.float32)
     keys = jnp.stack([jax.random.PRNGKey(m["seed"]) for m in members])
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *hparams)
-    return jax.vmap(lambda k, h, g: cerl.init(k, config, task, h, g))(keys, stacked, gammas)
+    return jax.jit(jax.vmap(lambda k, h, g: cerl.init(k, config, task, h, g)))(keys, stacked, gammas)
 
 
 def generation(states: cerl.CERLState, config: CERLConfig, task):

@@ -8,6 +8,8 @@ import numpy as np
 from envs.task import Task
 
 DEFAULT_MAX_EPISODE_STEPS = 1000
+# TF32 matmuls destabilise MJX physics on recent GPUs; the physics traces at full float32 precision.
+PHYSICS_PRECISION = "highest"
 
 
 def _as_float32(state):
@@ -34,10 +36,12 @@ def make_brax_task(name: str, backend: str, max_episode_steps: int) -> Task:
     low32, high32 = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
 
     def reset(key: jax.Array):
-        return _as_float32(env.reset(key))
+        with jax.default_matmul_precision(PHYSICS_PRECISION):
+            return _as_float32(env.reset(key))
 
     def step(state, action: jax.Array):
-        return _as_float32(env.step(state, jnp.clip(action, low32, high32)))
+        with jax.default_matmul_precision(PHYSICS_PRECISION):
+            return _as_float32(env.step(state, jnp.clip(action, low32, high32)))
 
     obs_shape = jax.eval_shape(reset, jax.random.PRNGKey(0)).obs.shape
     return Task(

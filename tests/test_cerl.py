@@ -96,6 +96,25 @@ def test_champion_score_is_tested_and_best_is_tracked(trajectory):
     scores = [float(m.champion_score) for m in metrics]
     assert all(np.isfinite(scores))
     np.testing.assert_allclose(float(states[-1].best_score), max(scores))
+    # Concurrent testing: each generation tests the champion selected at the end of the previous one.
+    for before, after, m in zip(states, states[1:], metrics):
+        assert int(m.champion_steps) == int(before.env_steps)
+        best = int(np.argmax(m.fitness))
+        assert leaves_equal(after.champion, jax.tree.map(lambda x: x[best], before.population))
+
+
+def test_sequential_test_scores_this_generations_champion():
+    config = CONFIG.replace(concurrent_test=False)
+    state = cerl.init(jax.random.PRNGKey(0), config, TASK)
+    before = state
+    state, m = step_fn(config)(state)
+    assert int(m.champion_steps) == int(m.env_steps)
+    # The tested champion is the fittest member, so its noise-free test on the same task scores like it.
+    from cerl_jax import champion
+    nets = cerl.task_networks(TASK, config)
+    best = jax.tree.map(lambda x: x[int(np.argmax(m.fitness))], before.population)
+    assert leaves_equal(state.champion, best)
+    assert np.isfinite(float(m.champion_score)) and m.learner_test.shape == (config.num_learners,)
 
 
 def test_sweep_of_two_seeds_equals_separate_runs():

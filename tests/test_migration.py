@@ -64,3 +64,8 @@ def test_nan_fitness_counts_as_weakest():
 def test_too_many_learners_raise(num_protected, q):
     with pytest.raises(ValueError):
         migrate(stacked(0, 6), jnp.zeros(6), stacked(1, q), num_protected)
+
+
+def test_population_and_fitness_sizes_must_agree():
+    with pytest.raises(ValueError):
+        migrate(stacked(0, 6), jnp.zeros(5), stacked(1, 1), 0)

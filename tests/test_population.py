@@ -14,13 +14,12 @@ SETTINGS = settings(max_examples=15, deadline=None)
 SHAPES = {"Dense_0": {"kernel": (4, 8), "bias": (8,)}, "LayerNorm_0": {"scale": (8,), "bias": (8,)},
           "Dense_1": {"kernel": (8, 3), "bias": (3,)}}
 DEFAULT = CERLConfig()  # k = 10, e = 2
-NO_MUTATION = CERLConfig(mut_prob=0.0, tournament_size=2)  # size-2 tournaments repeat winners often
-HALF_MUTATION = NO_MUTATION.replace(mut_prob=0.5)
-ALL_MUTATION = CERLConfig(mut_prob=1.0)
 
 crossover = jax.jit(P.single_point_crossover)
 mutate = jax.jit(P.mutate, static_argnums=2)
 apply_mutations = jax.jit(P.apply_mutations, static_argnums=2)
+draw_mutations = jax.jit(P.draw_mutations, static_argnums=(1, 2))
+tournament_select = jax.jit(P.tournament_select, static_argnums=(2, 3))
 evolve = jax.jit(P.evolve, static_argnums=3)
 plan_generation = jax.jit(P.plan_generation, static_argnums=2)
 breed = jax.jit(P.breed, static_argnums=4)
@@ -50,20 +49,20 @@ def same(a, b):
 # ---- rank and tournament ----
 
 @SETTINGS
-@given(st.lists(st.integers(-5, 5), min_size=1, max_size=12))
+@given(st.sampled_from([1, 2, 12]).flatmap(lambda n: st.lists(st.integers(-5, 5), min_size=n, max_size=n)))
 def test_rank_is_descending_and_stable(values):
     order = np.asarray(P.rank(jnp.asarray(values, jnp.float32)))
     assert order.dtype == np.int32
     np.testing.assert_array_equal(order, sorted(range(len(values)), key=lambda i: (-values[i], i)))
 
 
-def test_rank_puts_nan_last():
+def test_rank_puts_nan_last():  # a diverged actor counts as the worst
     np.testing.assert_array_equal(P.rank(jnp.array([1.0, jnp.nan, 3.0])), [2, 0, 1])
 
 
 def selected_ranks(tournament_size, k=10, num=5000):
     fitness = jnp.asarray(np.random.default_rng(7).permutation(k), jnp.float32)
-    winners = P.tournament_select(jax.random.key(0), fitness, num, tournament_size)
+    winners = tournament_select(jax.random.key(0), fitness, num, tournament_size)
     assert winners.shape == (num,) and winners.dtype == jnp.int32
     return np.asarray(jnp.argsort(P.rank(fitness))[winners])  # 0 = best
 
@@ -146,47 +145,44 @@ def test_vectorised_mutation_equals_sequential_loop_with_duplicates(seed, rule, 
     np.testing.assert_allclose(result, sequential_mutation(matrix, draws, config), rtol=1e-4, atol=1e-6)
 
 
-def test_mutate_equals_the_sequential_loop_on_its_own_draws():
-    config = CERLConfig(mut_frac=0.8, super_mut_prob=0.3, reset_mut_prob=0.3)
+def test_mutate_applies_its_draws_to_each_matrix_and_leaves_vectors_untouched():
     params = actor(3)
     key = jax.random.key(4)
-    new = P.mutate(key, params, config)
-    draws = P.draw_mutations(key, [params["Dense_0"]["kernel"].size, params["Dense_1"]["kernel"].size], config)
-    for name, matrix_draws in zip(["Dense_0", "Dense_1"], draws):
-        assert len(np.unique(np.asarray(matrix_draws.index))) < matrix_draws.index.size  # repeats occur
-        np.testing.assert_allclose(new[name]["kernel"],
-                                   sequential_mutation(params[name]["kernel"], matrix_draws, config),
-                                   rtol=1e-4, atol=1e-6)
+    new = jax.device_get(mutate(key, params, DEFAULT))
+    kernels = ["Dense_0", "Dense_1"]  # flattening order of the 2-D leaves
+    draws = draw_mutations(key, tuple(params[name]["kernel"].size for name in kernels), DEFAULT)
+    for name, matrix_draws in zip(kernels, draws):
+        np.testing.assert_allclose(new[name]["kernel"], sequential_mutation(params[name]["kernel"], matrix_draws,
+                                                                            DEFAULT), rtol=1e-5, atol=1e-6)
+        assert same(new[name]["bias"], params[name]["bias"])
+    assert same(new["LayerNorm_0"], params["LayerNorm_0"])
 
 
-def test_mutation_draw_counts_and_kind_frequencies():
+def test_large_matrix_draw_counts_frequencies_coverage_and_exact_replay():
     config = CERLConfig(super_mut_prob=0.2, reset_mut_prob=0.3)
-    draws, small = P.draw_mutations(jax.random.key(0), [400 * 300, 9], config)
-    assert draws.index.shape == (12000,) and small.index.shape == (0,)
-    assert 0 <= int(draws.index.min()) and int(draws.index.max()) < 400 * 300
-    kind = np.asarray(draws.kind)
+    draws, small = draw_mutations(jax.random.key(0), (400 * 300, 9), config)
+    assert draws.index.shape == (12000,) and small.index.shape == (0,)  # floor(0.1 * 9) = 0
+    index, kind = np.asarray(draws.index), np.asarray(draws.kind)
+    assert 0 <= index.min() and index.max() < 400 * 300
     assert abs(np.mean(kind == P.SUPER) - 0.2) < 0.015
     assert abs(np.mean(kind == P.RESET) - 0.8 * 0.3) < 0.015  # the elif: a second draw after no super-mutation
+    assert abs(index.mean() - 60000) < 1500 and len(np.unique(index)) < 11500  # uniform, many drawn twice
+    for normal in (np.asarray(draws.noise), np.asarray(draws.reset_value)):
+        assert abs(normal.mean()) < 0.04 and abs(normal.std() - 1) < 0.04
+    matrix = np.random.default_rng(0).normal(size=(400, 300)).astype(np.float32)
+    new = np.asarray(apply_mutations(jnp.asarray(matrix), draws, config))
+    np.testing.assert_allclose(new, sequential_mutation(matrix, draws, config), rtol=1e-4, atol=1e-6)
+    assert np.all(np.isfinite(new))
+    assert abs(np.mean(new != matrix) - (1 - np.exp(-0.1))) < 0.005  # mut_frac draws with replacement
     assert P.num_mutation_draws(100, 0.29) == 29
-
-
-def test_mutate_touches_about_mut_frac_of_each_matrix_and_no_vector():
-    rng = np.random.default_rng(0)
-    params = {"big": {"kernel": jnp.asarray(rng.normal(size=(400, 300)), jnp.float32), "bias": jnp.ones(300)},
-              "LayerNorm_0": {"scale": jnp.ones(400), "bias": jnp.zeros(400)}}
-    new = jax.device_get(mutate(jax.random.key(1), params, DEFAULT))
-    changed = np.mean(new["big"]["kernel"] != np.asarray(params["big"]["kernel"]))
-    assert abs(changed - (1 - np.exp(-DEFAULT.mut_frac))) < 0.005  # 12000 draws with replacement on 120000
-    assert same(new["big"]["bias"], params["big"]["bias"]) and same(new["LayerNorm_0"], params["LayerNorm_0"])
-    assert np.all(np.isfinite(new["big"]["kernel"]))
 
 
 def test_mutation_rules_scale_as_specified():
     matrix = jnp.array([[2.0, -3.0, 5.0]])
     draws = P.MutationDraws(index=jnp.array([0, 1, 2]), kind=jnp.array([P.NORMAL, P.SUPER, P.RESET]),
                             noise=jnp.array([0.5, 0.5, 0.5]), reset_value=jnp.array([9.0, 9.0, 0.25]))
-    relative = P.apply_mutations(matrix, draws, CERLConfig(mutation_rule="relative"))
-    literal = P.apply_mutations(matrix, draws, CERLConfig(mutation_rule="literal"))
+    relative = apply_mutations(matrix, draws, CERLConfig(mutation_rule="relative"))
+    literal = apply_mutations(matrix, draws, CERLConfig(mutation_rule="literal"))
     np.testing.assert_allclose(relative, [[2.0 * 1.05, -3.0 * 6.0, 0.25]], rtol=1e-6)  # w (1 + s z), s = 0.1 or 10
     np.testing.assert_allclose(literal, [[2.0 * 0.05, -3.0 * 5.0, 0.25]], rtol=1e-6)  # w * s z
 
@@ -194,54 +190,88 @@ def test_mutation_rules_scale_as_specified():
 def test_later_reset_discards_earlier_factors_and_earlier_reset_keeps_later_ones():
     draws = P.MutationDraws(index=jnp.array([0, 0, 1, 1]), kind=jnp.array([P.NORMAL, P.RESET, P.RESET, P.NORMAL]),
                             noise=jnp.array([1.0, 0.0, 0.0, 1.0]), reset_value=jnp.array([0.0, 7.0, 4.0, 0.0]))
-    result = P.apply_mutations(jnp.array([[3.0, 3.0]]), draws, DEFAULT)
+    result = apply_mutations(jnp.array([[3.0, 3.0]]), draws, DEFAULT)
     np.testing.assert_allclose(result, [[7.0, 4.0 * 1.1]], rtol=1e-6)
 
 
 # ---- evolve ----
 
-def test_elites_survive_unchanged_in_rank_order_and_all_others_change():
+def test_elites_survive_unchanged_in_rank_order():
     pop, fitness = population()
-    new, inherited = jax.device_get(evolve(jax.random.key(5), pop, fitness, ALL_MUTATION))
+    new, inherited = jax.device_get(evolve(jax.random.key(5), pop, fitness, DEFAULT))
     best = np.argsort(-np.asarray(fitness))
     for slot, idx in enumerate(best[:2]):
         assert same(member(new, slot), member(pop, int(idx)))
     np.testing.assert_array_equal(inherited[:2], np.asarray(fitness)[best[:2]])
-    assert not any(same(member(new, slot), member(pop, i)) for slot in range(2, 10) for i in range(10))
     assert set(inherited[2:]) <= set(np.asarray(fitness))
     assert jax.tree.map(np.shape, new) == jax.tree.map(jnp.shape, pop)
 
 
-def test_plan_reads_s_as_a_set():
+def is_crossover_of(child, a, b):
+    try:
+        for c, x, y in zip(jax.tree.leaves(child), jax.tree.leaves(a), jax.tree.leaves(b)):
+            cut_of(c, x, y)
+    except AssertionError:
+        return False
+    return True
+
+
+def test_without_mutation_offspring_are_copies_or_elite_crossovers_of_the_member_they_inherit_from():
+    pop, fitness = population()
+    config = DEFAULT.replace(mut_prob=0.0)
+    by_fitness = {float(f): i for i, f in enumerate(np.asarray(fitness))}  # fitness values are distinct
+    elites = [member(pop, int(i)) for i in np.argsort(-np.asarray(fitness))[:2]]
+    copies = 0
+    for seed in range(5):
+        new, inherited = jax.device_get(evolve(jax.random.key(seed), pop, fitness, config))
+        for slot in range(2, 10):
+            child, parent = member(new, slot), member(pop, by_fitness[float(inherited[slot])])
+            copies += same(child, parent)
+            assert same(child, parent) or any(is_crossover_of(child, elite, parent) for elite in elites)
+    assert copies >= 5 * 4  # about 6 of 8 slots hold distinct tournament winners
+
+
+def test_plan_reads_s_as_a_set_and_mutates_with_mut_prob():
     _, fitness = population()
-    for seed in range(20):
-        plan = jax.device_get(plan_generation(jax.random.key(seed), fitness, NO_MUTATION))
+    crossovers, mutated = 0, []
+    for seed in range(40):
+        plan = jax.device_get(plan_generation(jax.random.key(seed), fitness, DEFAULT))
         parent, cross = plan.parent, plan.is_crossover
         winners = parent[~cross]
         assert len(set(winners)) == len(winners) and not cross[0]  # first occurrences are kept, repeats replaced
         assert set(parent[cross]) <= set(winners)  # a child's S parent is a distinct winner
         assert set(plan.elite_partner) <= set(plan.elites)
         np.testing.assert_array_equal(plan.elites, np.argsort(-np.asarray(fitness))[:2])
+        crossovers += cross.sum()
+        mutated += list(plan.mutate)
+    assert crossovers > 40  # 8 size-3 tournaments of 10 repeat winners often
+    assert abs(np.mean(mutated) - DEFAULT.mut_prob) < 0.06  # 320 slots
+
+
+def make_plan(fitness, parent, is_crossover=None, mutate_mask=None, elite_partner=None):
+    parent = jnp.asarray(parent, jnp.int32)
+    false = jnp.zeros(parent.shape, bool)
+    return P.BreedingPlan(
+        elites=P.rank(fitness)[:2], parent=parent,
+        is_crossover=false if is_crossover is None else jnp.asarray(is_crossover),
+        elite_partner=P.rank(fitness)[jnp.zeros(parent.shape, int)] if elite_partner is None else elite_partner,
+        mutate=false if mutate_mask is None else jnp.asarray(mutate_mask))
 
 
 def test_distinct_winners_without_mutation_are_exact_copies():
     pop, fitness = population()
-    parent = jnp.array([3, 0, 7, 1, 9, 2, 8, 5], jnp.int32)
-    plan = P.BreedingPlan(elites=P.rank(fitness)[:2], parent=parent, is_crossover=jnp.zeros(8, bool),
-                          elite_partner=jnp.zeros(8, jnp.int32))
-    new, inherited = jax.device_get(breed(jax.random.key(0), pop, fitness, plan, NO_MUTATION))
-    for slot, idx in enumerate(np.asarray(parent)):
-        assert same(member(new, slot + 2), member(pop, int(idx)))
+    parent = [3, 0, 7, 1, 9, 2, 8, 5]
+    new, inherited = jax.device_get(breed(jax.random.key(0), pop, fitness, make_plan(fitness, parent), DEFAULT))
+    for slot, idx in enumerate(parent):
+        assert same(member(new, slot + 2), member(pop, idx))
     np.testing.assert_array_equal(inherited[2:], np.asarray(fitness)[parent])
 
 
-def test_offspring_without_mutation_are_copies_or_crossovers_of_an_elite_and_their_s_parent():
+def test_crossover_slots_combine_their_elite_and_s_parent_without_mutation():
     pop, fitness = population()
-    crossovers = 0
-    for seed in range(10):
-        key = jax.random.key(seed)
-        plan = plan_generation(key, fitness, NO_MUTATION)
-        new, inherited = jax.device_get(breed(key, pop, fitness, plan, NO_MUTATION))
+    for seed in range(5):
+        plan = plan_generation(jax.random.key(seed), fitness, DEFAULT)._replace(mutate=jnp.zeros(8, bool))
+        new, inherited = jax.device_get(breed(jax.random.key(seed), pop, fitness, plan, DEFAULT))
         plan = jax.device_get(plan)
         np.testing.assert_array_equal(inherited[2:], np.asarray(fitness)[plan.parent])
         for slot in range(8):
@@ -249,29 +279,26 @@ def test_offspring_without_mutation_are_copies_or_crossovers_of_an_elite_and_the
             if not plan.is_crossover[slot]:
                 assert same(child, parent)
                 continue
-            crossovers += 1
             elite = member(pop, int(plan.elite_partner[slot]))
             for c, x, y in zip(jax.tree.leaves(child), jax.tree.leaves(elite), jax.tree.leaves(parent)):
                 cut_of(c, x, y)
-    assert crossovers > 0
 
 
-def test_mutation_is_gated_by_mut_prob_and_spares_elites():
+def test_only_planned_slots_are_mutated_and_elites_never():
     pop, fitness = population()
-    mutated = []
-    for seed in range(40):
-        plan = plan_generation(jax.random.key(seed), fitness, NO_MUTATION)._replace(is_crossover=jnp.zeros(8, bool))
-        new, _ = jax.device_get(breed(jax.random.key(seed), pop, fitness, plan, HALF_MUTATION))
-        plan = jax.device_get(plan)
-        mutated += [not same(member(new, s + 2), member(pop, int(plan.parent[s]))) for s in range(8)]
-        assert all(same(member(new, s), member(pop, int(plan.elites[s]))) for s in range(2))
-    assert abs(np.mean(mutated) - 0.5) < 0.12  # 320 slots
+    mask = np.array([True, False] * 4)
+    plan = make_plan(fitness, [3, 0, 7, 1, 9, 2, 8, 5], mutate_mask=mask)
+    new, _ = jax.device_get(breed(jax.random.key(1), pop, fitness, plan, DEFAULT))
+    for slot in range(8):
+        copied = same(member(new, slot + 2), member(pop, int(plan.parent[slot])))
+        assert copied != mask[slot]
+    assert all(same(member(new, s), member(pop, int(plan.elites[s]))) for s in range(2))
 
 
 def test_evolve_rejects_a_population_of_the_wrong_size():
     pop, fitness = population(k=6)
     with pytest.raises(ValueError):
-        P.evolve(jax.random.key(0), pop, fitness, ALL_MUTATION)
+        P.evolve(jax.random.key(0), pop, fitness, DEFAULT)
 
 
 def test_everything_vmaps_over_seeds_like_separate_calls():
@@ -279,8 +306,8 @@ def test_everything_vmaps_over_seeds_like_separate_calls():
     a, b = actor(1), actor(2)
     keys = jax.random.split(jax.random.key(9), 2)
     cases = [  # (batched function of keys, the same jitted function for one key)
-        (lambda ks: jax.vmap(P.evolve, (0, None, None, None))(ks, pop, fitness, ALL_MUTATION),
-         lambda k: evolve(k, pop, fitness, ALL_MUTATION)),
+        (lambda ks: jax.vmap(P.evolve, (0, None, None, None))(ks, pop, fitness, DEFAULT),
+         lambda k: evolve(k, pop, fitness, DEFAULT)),
         (lambda ks: jax.vmap(P.mutate, (0, None, None))(ks, a, DEFAULT), lambda k: mutate(k, a, DEFAULT)),
         (jax.vmap(functools.partial(P.single_point_crossover, parent_a=a, parent_b=b)), lambda k: crossover(k, a, b)),
         (jax.vmap(functools.partial(P.tournament_select, fitness=fitness, num=4, tournament_size=3)),

@@ -1,0 +1,43 @@
+"""Wall-clock of CERL generations on a real task with the paper's settings: compile time and env steps/s."""
+import argparse
+import json
+import time
+
+import jax
+
+import envs
+from cerl_jax import cerl, sweep
+from cerl_jax.config import CERLConfig
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--task", default="humanoid")
+    p.add_argument("--backend", default=None)
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--steps", type=int, default=100_000, help="env-step budget of the timed part")
+    p.add_argument("--generations_per_call", type=int, default=1)
+    a = p.parse_args()
+    task = envs.make(a.task, a.backend)
+    config = CERLConfig()
+    members = sweep.grid(config, list(range(a.seeds)))
+    states = sweep.init(config, task, members)
+    run = jax.jit(lambda s: sweep.run(s, config, task, a.generations_per_call), donate_argnums=0)
+    t0 = time.time(); states, m = run(states); jax.block_until_ready(m); compile_s = time.time() - t0
+    rows, t = [], time.time()
+    while int(states.env_steps.min()) < a.steps:
+        states, m = run(states)
+        m = jax.device_get(m)
+        rows.append(dict(gen=int(m.generation[-1, 0]), steps=int(m.env_steps[-1].min()), t=round(time.time() - t, 2),
+                         champ=float(m.champion_score[-1].mean()), updates=int(m.updates[-1, 0])))
+        if len(rows) % 20 == 0:
+            print(json.dumps(rows[-1]), flush=True)
+    dt = time.time() - t
+    steps = int(states.env_steps.min())
+    print(json.dumps(dict(task=a.task, seeds=a.seeds, device=jax.devices()[0].device_kind, compile_s=round(compile_s, 1),
+                          wall_s=round(dt, 1), env_steps=steps, env_steps_per_s=round(steps / dt),
+                          generations=rows[-1]["gen"], final_champion=rows[-1]["champ"])))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,43 @@
+"""Learner updates per second of the TD3 portfolio at the paper's sizes (Humanoid 244/17, 400-300, batch 256)."""
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+
+from cerl_jax import portfolio, replay
+from cerl_jax.config import CERLConfig
+from cerl_jax.networks import make_networks
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--learners", type=int, default=4)
+    p.add_argument("--steps", type=int, default=4000, help="update steps per learner")
+    p.add_argument("--obs", type=int, default=244)
+    p.add_argument("--act", type=int, default=17)
+    p.add_argument("--capacity", type=int, default=100_000)
+    a = p.parse_args()
+    gammas = tuple(jnp.resize(jnp.array([0.9, 0.99, 0.997, 0.9995]), (a.learners,)).tolist())
+    config = CERLConfig(gammas=gammas, buffer_capacity=a.capacity)
+    nets = make_networks(a.act, -1.0, 1.0, config.hidden_sizes)
+    learners = portfolio.init_portfolio(jax.random.PRNGKey(0), nets, a.obs, config)
+    ks = jax.random.split(jax.random.PRNGKey(1), 5)
+    cap = a.capacity
+    data = replay.Transition(jax.random.normal(ks[0], (cap, a.obs)), jax.random.uniform(ks[1], (cap, a.act), minval=-1),
+                             jax.random.normal(ks[2], (cap,)), jax.random.normal(ks[3], (cap, a.obs)),
+                             jnp.zeros(cap, bool), jnp.zeros(cap, bool))
+    buf = replay.ReplayBuffer(data, jnp.zeros((), jnp.int32), jnp.asarray(cap, jnp.int32))
+    cycles = a.steps // config.policy_delay
+    train = jax.jit(lambda l, k: portfolio.train(l, buf, k, cycles, nets, config)[0])
+    t = time.time(); learners = jax.block_until_ready(train(learners, jax.random.PRNGKey(2))); compile_s = time.time() - t
+    t = time.time(); jax.block_until_ready(train(learners, jax.random.PRNGKey(3))); dt = time.time() - t
+    steps = cycles * config.policy_delay
+    print(json.dumps(dict(impl="cerl_jax", learners=a.learners, device=jax.devices()[0].device_kind,
+                          compile_s=round(compile_s, 1), scan_steps_per_s=round(steps / dt),
+                          learner_updates_per_s=round(a.learners * steps / dt))))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,18 @@
+"""Hopper: CERL (or a baseline via --algo) for 1.5M env steps, seeds 2018-2022, the paper's hyperparameters.
+
+--motivating runs the paper's motivating example instead: CERL with the discounts 0.0 and 1.0, up to 5M steps.
+"""
+import importlib.util
+import os
+import sys
+
+if importlib.util.find_spec("cerl_jax") is None:  # run from a checkout without installing
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from cerl_jax.experiment import Preset, main  # noqa: E402
+
+MOTIVATING = Preset("motivating", "the motivating example: CERL with gammas 0.0,1.0 for 5M env steps",
+                    config=dict(gammas=(0.0, 1.0)), run=dict(total_steps=5_000_000))
+
+if __name__ == "__main__":
+    main("hopper", 1_500_000, __doc__, presets=[MOTIVATING])

@@ -1,0 +1,81 @@
+"""Champion score against env steps: mean and 95% confidence interval over seeds, one curve per run folder."""
+import argparse
+import csv
+import json
+import pathlib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+# Two-sided 95% Student t quantiles for 1..30 degrees of freedom; 1.96 beyond.
+T_95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+
+def load_curves(run_dir: pathlib.Path, metric: str):
+    """{label: [(env_steps, values) per seed]} of one run folder; sweep values join the algo in the label."""
+    record = json.loads((run_dir / "config.json").read_text())
+    swept = list(record.get("sweep", {}))
+    series = {}
+    with open(run_dir / "metrics.csv", newline="") as file:
+        for row in csv.DictReader(file):
+            series.setdefault(int(row["member"]), []).append((float(row["env_steps"]), float(row[metric]), row))
+    curves = {}
+    for points in series.values():
+        label = " ".join([record["algo"], *(f"{n}={points[0][2][n]}" for n in swept)])
+        curves.setdefault(label, []).append((np.array([p[0] for p in points]), np.array([p[1] for p in points])))
+    return curves
+
+
+def mean_ci(curves, num_points: int = 200):
+    """Common env-step grid, mean and 95% CI half-width of the seeds' curves interpolated onto it."""
+    low, high = max(x[0] for x, _ in curves), min(x[-1] for x, _ in curves)
+    grid = np.linspace(low, high, num_points) if high > low else np.array([low])
+    values = np.stack([np.interp(grid, x, y) for x, y in curves])
+    n = len(curves)
+    if n < 2:
+        return grid, values[0], np.zeros_like(grid)
+    t = T_95[n - 2] if n - 1 <= len(T_95) else 1.96
+    return grid, values.mean(0), t * values.std(0, ddof=1) / np.sqrt(n)
+
+
+def plot(run_dirs, out: str, metric: str = "champion_score"):
+    """Draws every run folder's curves into `out`; a label shared by several folders gets the folder's name."""
+    runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric)) for d in run_dirs]
+    labels = [label for _, curves in runs for label in curves]
+    tasks = sorted({json.loads((d / "config.json").read_text())["task"] for d, _ in runs})
+    figure, axis = plt.subplots(figsize=(7, 4.5))
+    for run_dir, curves_by_label in runs:
+        for label, curves in curves_by_label.items():
+            name = f"{label} ({run_dir.name})" if labels.count(label) > 1 else label
+            grid, mean, half = mean_ci(curves)
+            line, = axis.plot(grid, mean, label=f"{name}, {len(curves)} seed(s)")
+            axis.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
+    axis.set_xlabel("environment steps")
+    axis.set_ylabel(metric.replace("_", " "))
+    axis.set_title(", ".join(tasks))
+    axis.legend()
+    axis.grid(alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(out, dpi=120)
+    plt.close(figure)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders written by the experiments")
+    parser.add_argument("--out", required=True, metavar="FILE.png", help="image to write")
+    parser.add_argument("--metric", default="champion_score", help="metrics.csv column to plot (default: %(default)s)")
+    args = parser.parse_args(argv)
+    for run_dir in args.run_dirs:
+        if not (pathlib.Path(run_dir) / "metrics.csv").exists():
+            parser.error(f"{run_dir} holds no metrics.csv")
+    plot(args.run_dirs, args.out, args.metric)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,224 @@
+"""Experiment runner: flags, run folder contents, sweeps, checkpoints and exact resume (point task, CPU)."""
+import csv
+import dataclasses
+import importlib.util
+import json
+import os
+import pathlib
+import shutil
+import struct
+import subprocess
+import sys
+
+import flax.serialization
+import numpy as np
+import pytest
+
+from cerl_jax import experiment
+from cerl_jax.config import CERLConfig
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+BUDGET = 1200
+TINY = ["--task", "point", "--max_episode_steps", "25", "--hidden_sizes", "16", "--pop_size", "4",
+        "--gammas", "0.9,0.99", "--batch_size", "16", "--buffer_capacity", "2000", "--test_episodes", "2",
+        "--rollout_size", "2", "--learning_starts_batches", "2", "--seeds", "1,2", "--sweep", "ucb_c=0,5",
+        "--checkpoint_every", "3", "--keep_checkpoints", "2"]
+
+
+def run_main(argv, total_steps=BUDGET):
+    return experiment.main("point", total_steps, "test", argv=argv)
+
+
+def read_rows(run_dir):
+    with open(run_dir / "metrics.csv", newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def scalar_events(tb_dir):
+    """(tag, step) of every scalar in the TFRecord event files of `tb_dir`."""
+    from tensorboardX.proto import event_pb2
+
+    found = set()
+    for path in tb_dir.glob("events.out.tfevents.*"):
+        data, pos = path.read_bytes(), 0
+        while pos < len(data):
+            (length,) = struct.unpack("<Q", data[pos:pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + length])
+            pos += 12 + length + 4
+            found.update((v.tag, event.step) for v in event.summary.value)
+    return found
+
+
+def load_script(name):
+    spec = importlib.util.spec_from_file_location(f"script_{name}", ROOT / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def no_execute(monkeypatch):
+    def refuse(plan):
+        raise AssertionError("execute() reached: the error should have come first")
+
+    monkeypatch.setattr(experiment, "execute", refuse)
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("full") / "run"
+    summary = run_main(TINY + ["--run_dir", str(run_dir)])
+    return run_dir, summary
+
+
+def test_every_config_field_has_a_flag():
+    parser = experiment.parser_for("point", 100)
+    options = {s for action in parser._actions for s in action.option_strings}
+    missing = [f.name for f in dataclasses.fields(CERLConfig) if f"--{f.name}" not in options]
+    assert not missing
+    assert "default: 0.9,0.99,0.997,0.9995" in parser.format_help()
+
+
+def test_flags_parse_into_the_config():
+    parser = experiment.parser_for("point", 100)
+    args = parser.parse_args(["--gammas", "0.5,0.9", "--bootstrap_truncation", "false", "--hidden_sizes", "8,8",
+                              "--pop_size", "6", "--mutation_rule", "literal"])
+    assert experiment.config_from_args(args) == CERLConfig(
+        gammas=(0.5, 0.9), bootstrap_truncation=False, hidden_sizes=(8, 8), pop_size=6, mutation_rule="literal")
+    assert experiment.config_from_args(parser.parse_args(["--bootstrap_truncation", "TRUE"])).bootstrap_truncation
+    assert experiment.config_from_args(parser.parse_args([])) == CERLConfig()
+
+
+def test_presets_baselines_and_explicit_flags(tmp_path):
+    hopper = load_script("hopper")
+    parser = experiment.parser_for("hopper", 1_500_000, presets=[hopper.MOTIVATING])
+    plan = experiment.prepare(parser.parse_args(["--small", "--motivating", "--pop_size", "6",
+                                                 "--run_dir", str(tmp_path / "a")]))
+    assert (plan.config.gammas, plan.config.pop_size, plan.config.hidden_sizes) == ((0.0, 1.0), 6, (32, 32))
+    assert (plan.total_steps, plan.seeds, plan.backend) == (5_000, (2018,), "mjx")
+    plan = experiment.prepare(parser.parse_args(["--motivating", "--run_dir", str(tmp_path / "b")]))
+    assert (plan.total_steps, plan.seeds, plan.config.gammas) == (5_000_000, experiment.DEFAULT_SEEDS, (0.0, 1.0))
+    plan = experiment.prepare(parser.parse_args(["--algo", "td3", "--baseline_gamma", "0.98",
+                                                 "--run_dir", str(tmp_path / "c")]))
+    assert (plan.config.pop_size, plan.config.gammas, plan.config.rollout_size) == (0, (0.98,), 1)
+    assert not any(tmp_path.iterdir())  # preparing creates nothing
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["--mut_prob", "2"], "mut_prob"),
+    (["--bootstrap_truncation", "maybe"], "--bootstrap_truncation"),
+    (["--pop_size", "4", "--gammas", "0.9,0.99,0.999,0.9999"], "pop_size"),
+    (["--sweep", "tau=0.1,0.2"], "tau"),
+    (["--sweep", "gammas=0.9:0.99"], "gammas"),
+    (["--backend", "mjx"], "backend"),
+    (["--total_steps", "0"], "total_steps"),
+])
+def test_bad_values_are_usage_errors_before_compiling(argv, named, tmp_path, capsys, no_execute):
+    with pytest.raises(SystemExit) as exit_info:
+        run_main(argv + ["--run_dir", str(tmp_path / "run")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and named in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_run_folder_contents(full_run):
+    run_dir, summary = full_run
+    record = json.loads((run_dir / "config.json").read_text())
+    assert record["config"]["hidden_sizes"] == [16] and record["config"]["gammas"] == [0.9, 0.99]
+    assert (record["task"], record["backend"], record["algo"], record["total_steps"]) == ("point", "jax", "cerl",
+                                                                                        BUDGET)
+    rows = read_rows(run_dir)
+    generations = max(int(r["generation"]) for r in rows)
+    assert len(rows) == 4 * generations
+    assert {"learner_value_0", "learner_value_1", "critic_loss_1", "champion_score"} <= set(rows[0])
+    for member in range(4):
+        mine = [r for r in rows if int(r["member"]) == member]
+        steps = [int(r["env_steps"]) for r in mine]
+        assert [int(r["generation"]) for r in mine] == list(range(1, generations + 1))
+        assert steps == sorted(steps) and steps[-1] == summary["members"][member]["env_steps"]
+    final = [int(r["env_steps"]) for r in rows[-4:]]
+    before = [int(r["env_steps"]) for r in rows[-8:-4]]
+    assert min(final) >= BUDGET > min(before)  # stops at the first generation that reaches the budget
+
+    events = scalar_events(run_dir / "tb")
+    assert {(f"champion_score/m3_seed2_ucb_c5.0", g) for g in range(1, generations + 1)} <= events
+
+    champion = flax.serialization.msgpack_restore((run_dir / "best_champion.msgpack").read_bytes())
+    assert champion["score"] == pytest.approx(summary["best_score"])
+    assert champion["score"] == max(float(r["champion_score"]) for r in rows)
+    assert champion["actor"]["params"]["Dense_0"]["kernel"].shape == (4, 16)
+    assert json.loads((run_dir / "summary.json").read_text())["best_member"] == summary["best_member"]
+
+    steps_kept = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+    assert len(steps_kept) == 2 and steps_kept[-1] == generations
+
+
+def test_sweep_members_and_columns(full_run):
+    run_dir, _ = full_run
+    rows = read_rows(run_dir)
+    assert [(r["member"], r["seed"], r["ucb_c"]) for r in rows[:4]] == [
+        ("0", "1", "0.0"), ("1", "1", "5.0"), ("2", "2", "0.0"), ("3", "2", "5.0")]
+    assert json.loads((run_dir / "config.json").read_text())["members"] == [
+        {"seed": 1, "ucb_c": 0.0}, {"seed": 1, "ucb_c": 5.0}, {"seed": 2, "ucb_c": 0.0}, {"seed": 2, "ucb_c": 5.0}]
+    # The first generation depends on the seed only (ucb_c first acts on the next allocation).
+    strip = lambda r: {k: v for k, v in r.items() if k not in ("member", "ucb_c")}
+    assert strip(rows[0]) == strip(rows[1]) and strip(rows[0]) != strip(rows[2])
+
+
+def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
+    full_dir, _ = full_run
+    run_dir = tmp_path / "run"
+    run_main(TINY + ["--run_dir", str(run_dir)], total_steps=500)
+    # Crash after the latest checkpoint: its folder is lost and metrics.csv ends in a torn row.
+    kept = sorted((p for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
+    assert len(kept) == 2
+    shutil.rmtree(kept[-1])
+    with open(run_dir / "metrics.csv", "a") as file:
+        file.write("0,1,0.0,99,12")
+    summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET)])
+    assert (run_dir / "metrics.csv").read_text() == (full_dir / "metrics.csv").read_text()
+    assert json.loads((run_dir / "config.json").read_text())["total_steps"] == BUDGET
+    assert summary["best_score"] == json.loads((full_dir / "summary.json").read_text())["best_score"]
+    assert ((run_dir / "best_champion.msgpack").read_bytes() == (full_dir / "best_champion.msgpack").read_bytes())
+
+
+@pytest.mark.parametrize("argv, named", [(["--tau", "0.01"], "tau"), (["--seeds", "1"], "seeds"),
+                                         (["--sweep", "ucb_c=0,6"], "sweep"), (["--algo", "erl"], "gammas")])
+def test_resume_refuses_a_different_run(full_run, argv, named, capsys, no_execute):
+    run_dir, _ = full_run
+    with pytest.raises(SystemExit):
+        run_main(["--resume", str(run_dir)] + argv)
+    err = capsys.readouterr().err
+    assert "error:" in err and named in err and "differs" in err
+
+
+def test_resume_at_budget_adds_nothing(full_run):
+    run_dir, summary = full_run
+    before = (run_dir / "metrics.csv").read_text()
+    assert run_main(TINY + ["--resume", str(run_dir)])["members"] == summary["members"]
+    assert (run_dir / "metrics.csv").read_text() == before
+
+
+def test_plot(full_run, tmp_path):
+    plot = load_script("plot")
+    grid, mean, half = plot.mean_ci([(np.array([0.0, 10.0]), np.array([0.0, 2.0])),
+                                     (np.array([0.0, 10.0]), np.array([2.0, 4.0]))], num_points=3)
+    np.testing.assert_allclose(mean, [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(half, [12.706, 12.706, 12.706], rtol=1e-6)
+    out = tmp_path / "curves.png"
+    plot.main([str(full_run[0]), "--out", str(out)])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_scripts_help():
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the scripts find the package themselves
+    names = ["humanoid", "hopper", "swimmer", "halfcheetah", "walker2d", "plot"]
+    processes = [subprocess.Popen([sys.executable, f"experiments/{n}.py", "--help"], cwd=ROOT, env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for n in names]
+    outputs = {n: p.communicate(timeout=120) for n, p in zip(names, processes)}
+    for name, process in zip(names, processes):
+        assert process.returncode == 0, outputs[name][1]
+        assert "usage:" in outputs[name][0]
+    assert "--motivating" in outputs["hopper"][0] and "--tau" in outputs["humanoid"][0]
+    assert "--out" in outputs["plot"][0]
