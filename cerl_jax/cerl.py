@@ -65,6 +65,24 @@ class Metrics:
     learner_rollout_return: jax.Array
     critic_loss: jax.Array
     actor_loss: jax.Array
+    # Non-finite values found this generation (in the order of NONFINITE_SOURCES); all False in a healthy run.
+    nonfinite: jax.Array
+    dropped_transitions: jax.Array  # non-finite transitions left out of the buffer
+
+
+NONFINITE_SOURCES = ("transitions", "returns", "losses", "population", "learners")
+
+
+def _all_finite(tree):
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+def _finite_rows(transitions):
+    """Per row: every float field of the transition is finite."""
+    rows = [jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1) for x in jax.tree.leaves(transitions)
+            if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(rows), axis=0)
 
 
 def task_networks(task, config: CERLConfig) -> Networks:
@@ -155,11 +173,18 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
 
     if q:
         # Each learner's value and rollout count from its noisy rollouts.
+        if config.drop_nonfinite_transitions:  # a non-finite return leaves the learner's value unchanged
+            slot_scores = jnp.where(jnp.isfinite(slot_scores), slot_scores, learners.value[state.allocation])
         values, counts = allocation.update_values(learners.value, learners.count, state.allocation, slot_scores,
                                                   state.hparams.value_alpha)
         learners = learners.replace(value=values, count=counts)
         # Every step of every actor enters the shared buffer.
-        buffer = replay.add(buffer, *episodes.flat_transitions())
+        transitions, valid = episodes.flat_transitions()
+        finite_rows = _finite_rows(transitions)
+        bad_rows = jnp.sum(valid & ~finite_rows)
+        if config.drop_nonfinite_transitions:
+            valid = valid & finite_rows
+        buffer = replay.add(buffer, transitions, valid)
         # As many updates per learner as env steps were taken, once the buffer holds enough batches.
         ready = buffer.size > config.min_buffer_size
         owed = jnp.where(ready, state.update_debt + generation_steps * config.updates_per_step, 0.0)
@@ -171,6 +196,7 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
                                                       state.hparams.ucb_c, b)
     else:
         cycles, update_debt, new_allocation = jnp.zeros((), jnp.int32), state.update_debt, state.allocation
+        bad_rows = jnp.zeros((), jnp.int32)
 
     gen = state.generation + 1
     env_steps = state.env_steps + generation_steps
@@ -205,7 +231,13 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
         learner_count=learners.count if q else zeros_q.astype(jnp.int32),
         learner_share=allocation.allocation_shares(state.allocation, q) if q else zeros_q,
         learner_test=learner_test if q else zeros_q, learner_rollout_return=slot_mean,
-        critic_loss=info.critic_loss if q else zeros_q, actor_loss=info.actor_loss if q else zeros_q)
+        critic_loss=info.critic_loss if q else zeros_q, actor_loss=info.actor_loss if q else zeros_q,
+        nonfinite=jnp.stack([
+            (bad_rows > 0) & (not config.drop_nonfinite_transitions),
+            ~jnp.all(jnp.isfinite(episodes.returns)) & (not config.drop_nonfinite_transitions),
+            ~_all_finite((info.critic_loss, info.actor_loss) if q else ()),
+            ~_all_finite(pop), ~_all_finite(learners)]),
+        dropped_transitions=bad_rows if config.drop_nonfinite_transitions else jnp.zeros((), jnp.int32))
     new_state = state.replace(
         population=pop, portfolio=learners, buffer=buffer, allocation=new_allocation, key=key, generation=gen,
         env_steps=env_steps, update_debt=update_debt, champion=champion_actor, best_actor=best_actor,

@@ -50,6 +50,8 @@ class CERLConfig:
 
     # Shared replay buffer.
     buffer_capacity: int = 1_000_000
+    # True: transitions holding NaN or inf (MJX produces some) are left out of the buffer instead of stopping a run.
+    drop_nonfinite_transitions: bool = False
 
     # Resource manager (allocation of b learner rollouts).
     rollout_size: int = 10  # b
@@ -138,6 +140,8 @@ class CERLConfig:
             _fail("hidden_sizes", self.hidden_sizes, "must be a non-empty tuple of positive layer widths")
         if not isinstance(self.bootstrap_truncation, bool):
             _fail("bootstrap_truncation", self.bootstrap_truncation, "must be True or False")
+        if not isinstance(self.drop_nonfinite_transitions, bool):
+            _fail("drop_nonfinite_transitions", self.drop_nonfinite_transitions, "must be True or False")
         if not isinstance(self.concurrent_test, bool):
             _fail("concurrent_test", self.concurrent_test, "must be True or False")
         if self.action_squash not in ACTION_SQUASHES:

@@ -215,15 +215,19 @@ def _latest_checkpoint(run_dir: pathlib.Path) -> int | None:
         manager.close()
 
 
-def _load_saved(run_dir: pathlib.Path) -> dict:
+def _load_saved(run_dir: pathlib.Path) -> tuple:
+    """The saved run record of `run_dir` and its CERLConfig."""
     try:
-        return json.loads((run_dir / "config.json").read_text())
+        saved = json.loads((run_dir / "config.json").read_text())
     except FileNotFoundError:
         raise UsageError(f"--resume {run_dir}: no config.json there") from None
+    unknown = set(saved["config"]) - {f.name for f in dataclasses.fields(CERLConfig)}
+    if unknown:
+        raise UsageError(f"--resume {run_dir}: the saved config has fields CERLConfig lacks: {sorted(unknown)}")
+    return saved, CERLConfig(**saved["config"])
 
 
-def _differences(plan: Plan, saved: dict) -> list:
-    saved_config = CERLConfig(**saved["config"])
+def _differences(plan: Plan, saved: dict, saved_config: CERLConfig) -> list:
     changed = [(f.name, getattr(saved_config, f.name), getattr(plan.config, f.name))
                for f in dataclasses.fields(CERLConfig)
                if getattr(saved_config, f.name) != getattr(plan.config, f.name)]
@@ -235,7 +239,7 @@ def _differences(plan: Plan, saved: dict) -> list:
 def prepare(args) -> Plan:
     """Checks the command line (and the run folder to resume) and returns the plan; raises UsageError."""
     resume = pathlib.Path(args.resume) if args.resume else None
-    saved = _load_saved(resume) if resume else None
+    saved, saved_config = _load_saved(resume) if resume else (None, CERLConfig())
     preset_run = {}
     for preset in sorted(_active_presets(args), key=lambda p: p is SMALL):  # --small's budget wins
         preset_run.update(preset.run)
@@ -258,8 +262,7 @@ def prepare(args) -> Plan:
     sweeps = parse_sweep(args.sweep) if args.sweep else {
         name: [tuple(v) if name == "gammas" else v for v in values] for name, values in setting("sweep", {}).items()}
     try:
-        base = CERLConfig(**saved["config"]) if saved else CERLConfig()
-        config = baselines.configure(algo, config_from_args(args, base), gamma)
+        config = baselines.configure(algo, config_from_args(args, saved_config), gamma)
         members = sweep.grid(config, seeds, sweeps)
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -281,7 +284,7 @@ def prepare(args) -> Plan:
     plan = Plan(config, task, backend, algo, gamma, seeds, sweeps, members, total_steps, run_dir=run_dir,
                 resume=resume is not None, **control)
     if saved:
-        changed = _differences(plan, saved)
+        changed = _differences(plan, saved, saved_config)
         if changed:
             listed = "; ".join(f"{name}: saved {old!r}, requested {new!r}" for name, old, new in changed)
             raise UsageError(f"--resume {run_dir}: the run differs from the saved one in {listed} "
@@ -330,7 +333,7 @@ def _truncate_rows(path: pathlib.Path, rows: int):
             raise RuntimeError(f"{path} is missing but the checkpoint records {rows} rows")
         return
     with open(path, "rb+") as file:
-        for line_number in range(rows + 1):
+        for _ in range(rows + 1):
             if not file.readline().endswith(b"\n"):
                 raise RuntimeError(f"{path} holds fewer rows than the {rows} its checkpoint records")
         file.truncate(file.tell())
@@ -345,12 +348,15 @@ class MetricsLog:
         self.rows = rows
         self.members = members
         self.swept = [name for name in members[0] if name != "seed"]
-        self.labels = [f"m{i}_seed{m['seed']}" + "".join(f"_{n}{_swept_cell(m[n])}" for n in self.swept).replace(":", "-")
-                       for i, m in enumerate(members)]  # TensorBoard tags keep only [A-Za-z0-9_.-/]
+        # TensorBoard tags keep only [A-Za-z0-9_.-/].
+        self.labels = [(f"m{i}_seed{m['seed']}" + "".join(f"_{n}{_swept_cell(m[n])}" for n in self.swept))
+                       .replace(":", "-") for i, m in enumerate(members)]
         self.file = open(self.path, "a", newline="")
         self.csv = csv.writer(self.file, lineterminator="\n")
         self.header = None  # known from the first metrics
-        self.tensorboard = tensorboardX.SummaryWriter(str(run_dir / "tb"), purge_step=generation + 1)
+        # On resume, TensorBoard drops the events logged after the checkpoint (generation > `generation`).
+        self.tensorboard = tensorboardX.SummaryWriter(str(run_dir / "tb"),
+                                                      purge_step=generation + 1 if generation else None)
 
     def append(self, metrics):
         """Writes host `metrics` shaped (generations, members, ...)."""

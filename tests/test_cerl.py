@@ -122,12 +122,13 @@ def test_sweep_of_two_seeds_equals_separate_runs():
     assert [(m["seed"], m["ucb_c"]) for m in members] == [(3, 0.0), (3, 5.0), (4, 0.0), (4, 5.0)]
     states = sweep.init(CONFIG, TASK, members)
     swept, swept_metrics = jax.jit(lambda s: sweep.run(s, CONFIG, TASK, 2))(states)
-    run_alone = jax.jit(lambda s: cerl.run(s, CONFIG, TASK, 2))
     for i in (0, 3):
         hp = cerl.Hyperparams.from_config(CONFIG.replace(ucb_c=members[i]["ucb_c"]))
-        alone, alone_metrics = run_alone(cerl.init(jax.random.PRNGKey(members[i]["seed"]), CONFIG, TASK, hp))
-        for a, b in zip(jax.tree.leaves(alone_metrics), jax.tree.leaves(jax.tree.map(lambda x: x[:, i], swept_metrics))):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+        alone = cerl.init(jax.random.PRNGKey(members[i]["seed"]), CONFIG, TASK, hp)
+        for g in range(2):
+            alone, alone_metrics = step_fn(CONFIG)(alone)
+            for a, b in zip(jax.tree.leaves(alone_metrics), jax.tree.leaves(jax.tree.map(lambda x: x[g, i], swept_metrics))):
+                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
         for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(jax.tree.map(lambda x: x[i], swept))):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
@@ -153,3 +154,26 @@ def test_baselines_are_configurations_of_the_same_generation(algorithm):
     else:
         assert state.portfolio is None and state.buffer is None
         assert int(m.generation_steps) <= CONFIG.pop_size * TASK.max_episode_steps
+
+
+def test_nonfinite_transitions_are_flagged_or_dropped():
+    """A task whose reward turns NaN: flagged by default, left out of the buffer with drop_nonfinite_transitions."""
+    import dataclasses
+
+    def step(state, action):
+        nxt = TASK.step(state, action)
+        return nxt.replace(reward=jnp.where(nxt.obs[2] > nxt.obs[0], jnp.nan, nxt.reward))
+
+    task = dataclasses.replace(TASK, step=step)
+    for drop in (False, True):
+        config = CONFIG.replace(drop_nonfinite_transitions=drop, pop_size=0, rollout_size=6, concurrent_test=False)
+        state = cerl.init(jax.random.PRNGKey(0), config, task)
+        state, m = jax.jit(lambda s: cerl.generation(s, config, task))(state)
+        flags = dict(zip(cerl.NONFINITE_SOURCES, np.asarray(m.nonfinite)))
+        if drop:
+            assert not any(flags.values()) and int(m.dropped_transitions) > 0
+            assert int(state.buffer.size) == int(m.generation_steps) - int(m.dropped_transitions)
+            assert np.all(np.isfinite(state.buffer.data.reward))
+        else:
+            assert flags["transitions"] and flags["returns"]
+            assert int(state.buffer.size) == int(m.generation_steps)

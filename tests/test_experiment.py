@@ -212,7 +212,9 @@ def test_plot(full_run, tmp_path):
 
 
 def test_scripts_help():
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the scripts find the package themselves
+    # Without the checkout on PYTHONPATH: the scripts find the package themselves.
+    paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p and pathlib.Path(p).resolve() != ROOT]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))
     names = ["humanoid", "hopper", "swimmer", "halfcheetah", "walker2d", "plot"]
     processes = [subprocess.Popen([sys.executable, f"experiments/{n}.py", "--help"], cwd=ROOT, env=env,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for n in names]

@@ -13,6 +13,7 @@ OBS, ACT, B = 5, 2, 16
 LOW, HIGH = np.array([-0.4, -1.0]), np.array([0.4, 2.0])
 CONFIG = CERLConfig(hidden_sizes=(8, 6), batch_size=B, buffer_capacity=1000, learning_starts_batches=1)
 NETS = make_networks(ACT, LOW, HIGH, CONFIG.hidden_sizes)
+td3_update = jax.jit(pf.td3_update, static_argnums=(3, 4))
 
 
 def np_mlp(params, x):
@@ -91,7 +92,7 @@ def test_truncated_transitions_bootstrap_only_when_switched_on():
 
 def test_policy_delay_and_soft_targets():
     st, batch = learner(), make_batch(jax.random.PRNGKey(1))
-    s1, info1 = pf.td3_update(st, batch, jax.random.PRNGKey(5), NETS, CONFIG)
+    s1, info1 = td3_update(st, batch, jax.random.PRNGKey(5), NETS, CONFIG)
     tau = CONFIG.tau
     assert int(s1.steps) == 1 and float(info1.actor_loss) == 0.0
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(s1.actor), jax.tree.leaves(st.actor)))
@@ -99,7 +100,7 @@ def test_policy_delay_and_soft_targets():
         np.testing.assert_allclose(t, (1 - tau) * old + tau * new, rtol=1e-5, atol=1e-7)
     assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(s1.critic), jax.tree.leaves(st.critic)))
 
-    s2, info2 = pf.td3_update(s1, batch, jax.random.PRNGKey(6), NETS, CONFIG)
+    s2, info2 = td3_update(s1, batch, jax.random.PRNGKey(6), NETS, CONFIG)
     assert int(s2.steps) == 2 and float(info2.actor_loss) != 0.0
     assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(s2.actor), jax.tree.leaves(s1.actor)))
     for t, old, new in zip(*(jax.tree.leaves(x) for x in (s2.target_actor, s1.target_actor, s2.actor))):
@@ -120,7 +121,7 @@ def test_cycle_equals_successive_updates():
     cyc, _ = pf.td3_cycle(st, batches, key, NETS, CONFIG)
     seq = st
     for i, k in enumerate(jax.random.split(key, CONFIG.policy_delay)):
-        seq, _ = pf.td3_update(seq, jax.tree.map(lambda x: x[i], batches), k, NETS, CONFIG)
+        seq, _ = td3_update(seq, jax.tree.map(lambda x: x[i], batches), k, NETS, CONFIG)
     for a, b in zip(jax.tree.leaves(cyc), jax.tree.leaves(seq)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
@@ -136,7 +137,7 @@ def test_vmapped_portfolio_equals_separate_updates():
         new, info = update(port, batches, keys)
         for i in range(4):
             one = jax.tree.map(lambda x: x[i], port)
-            sep, sep_info = pf.td3_update(one, jax.tree.map(lambda x: x[i], batches), keys[i], NETS, CONFIG)
+            sep, sep_info = td3_update(one, jax.tree.map(lambda x: x[i], batches), keys[i], NETS, CONFIG)
             for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[i], new)), jax.tree.leaves(sep)):
                 np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
             np.testing.assert_allclose(info.critic_loss[i], sep_info.critic_loss, rtol=1e-5)
