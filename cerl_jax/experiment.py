@@ -21,7 +21,7 @@ import tensorboardX
 import tqdm
 
 import envs
-from cerl_jax import baselines, sweep
+from cerl_jax import baselines, cerl, sweep
 from cerl_jax.config import CERLConfig
 
 DEFAULT_SEEDS = (2018, 2019, 2020, 2021, 2022)
@@ -33,6 +33,23 @@ CONTROL_DEFAULTS = dict(generations_per_call=1, checkpoint_every=20, keep_checkp
 
 class UsageError(ValueError):
     """A bad command line, found before anything compiles."""
+
+
+class NonFiniteError(RuntimeError):
+    """A generation produced NaN or inf; the run stops and keeps its last good checkpoint."""
+
+
+def check_finite(metrics, members: list, last_checkpoint):
+    """Raises NonFiniteError naming what went non-finite, in which generation and member."""
+    flags = np.asarray(metrics.nonfinite)  # (generations, members, sources)
+    if not flags.any():
+        return
+    g, m = (int(i) for i in np.argwhere(flags.any(axis=-1))[0])
+    sources = [name for name, bad in zip(cerl.NONFINITE_SOURCES, flags[g, m]) if bad]
+    raise NonFiniteError(
+        f"non-finite values in {', '.join(sources)} at generation {int(metrics.generation[g, m])} of member {m} "
+        f"(seed {members[m]['seed']}); the last good checkpoint is generation {last_checkpoint}. "
+        "If MJX produced them, --drop_nonfinite_transitions true leaves such transitions out instead.")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -529,6 +546,7 @@ def execute(plan: Plan) -> dict:
             states, metrics = program(states)
             metrics = jax.device_get(metrics)
             log.append(metrics)
+            check_finite(metrics, members, manager.latest_step())
             steps, generation = np.asarray(metrics.env_steps[-1]), int(np.max(metrics.generation[-1]))
             progress = dict(rows=log.rows, last_champion=[float(s) for s in metrics.champion_score[-1]])
             bar.update(int(min(steps.min(), plan.total_steps)) - bar.n)
@@ -571,4 +589,7 @@ def main(task_name: str, total_steps: int, description: str | None = None, prese
         plan = prepare(args)
     except UsageError as error:
         parser.error(str(error))
-    return execute(plan)
+    try:
+        return execute(plan)
+    except NonFiniteError as error:
+        raise SystemExit(f"error: {error}")

@@ -224,3 +224,15 @@ def test_scripts_help():
         assert "usage:" in outputs[name][0]
     assert "--motivating" in outputs["hopper"][0] and "--tau" in outputs["humanoid"][0]
     assert "--out" in outputs["plot"][0]
+
+
+def test_nonfinite_values_stop_the_run_and_keep_the_last_good_checkpoint(tmp_path):
+    """Learning rates of 1e30 blow the learners up: the run stops naming the source; no bad state is saved."""
+    run_dir = tmp_path / "nan"
+    argv = TINY[:-8] + ["--seeds", "1", "--checkpoint_every", "1", "--run_dir", str(run_dir),
+                        "--actor_lr", "1e30", "--critic_lr", "1e30", "--learning_starts_batches", "20"]
+    with pytest.raises(SystemExit, match=r"non-finite values in .*(losses|learners).* at generation (\d+)") as error:
+        run_main(argv, total_steps=5000)
+    bad_generation = int(__import__("re").search(r"at generation (\d+)", str(error.value)).group(1))
+    saved = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+    assert saved and max(saved) < bad_generation
