@@ -1,6 +1,7 @@
 """CERL end to end (Algorithm 2): `init` builds the run state, `generation` advances it by one generation."""
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -97,6 +98,7 @@ def example_transition(task) -> replay.Transition:
                              jnp.zeros((), bool), jnp.zeros((), bool))
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def init(key, config: CERLConfig, task, hparams: Hyperparams | None = None, gammas=None) -> CERLState:
     """Algorithm 2, lines 1-6: portfolio, uniform allocation, population and an empty shared buffer."""
     networks = task_networks(task, config)

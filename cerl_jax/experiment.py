@@ -9,6 +9,8 @@ import functools
 import json
 import os
 import pathlib
+import shutil
+import sys
 import time
 import typing
 
@@ -33,6 +35,10 @@ CONTROL_DEFAULTS = dict(generations_per_call=1, checkpoint_every=20, keep_checkp
 
 class UsageError(ValueError):
     """A bad command line, found before anything compiles."""
+
+
+class CheckpointError(RuntimeError):
+    """No checkpoint of the run folder to resume can be restored."""
 
 
 class NonFiniteError(RuntimeError):
@@ -217,8 +223,9 @@ class Plan:
             total_steps=self.total_steps, **{k: getattr(self, k) for k in CONTROL_DEFAULTS}))
 
 
-def _checkpoint_manager(run_dir: pathlib.Path, keep: int | None = None, create: bool = False):
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create)
+def _checkpoint_manager(run_dir: pathlib.Path, keep: int | None = None, writable: bool = False):
+    """The run's checkpoint manager; a writable one first removes unfinished (temporary) checkpoint folders."""
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=writable, cleanup_tmp_directories=writable)
     return ocp.CheckpointManager((run_dir / "checkpoints").resolve(), options=options)
 
 
@@ -232,16 +239,33 @@ def _latest_checkpoint(run_dir: pathlib.Path) -> int | None:
         manager.close()
 
 
+def _read_record(run_dir: pathlib.Path) -> dict:
+    """The parsed config.json of the run folder `run_dir`; raises UsageError if there is none."""
+    if not run_dir.is_dir():
+        raise UsageError(f"--resume {run_dir}: no such run folder")
+    path = run_dir / "config.json"
+    try:
+        saved = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UsageError(f"--resume {run_dir}: no config.json there; is it a run folder?") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise UsageError(f"--resume {run_dir}: cannot read {path}: {error}") from None
+    missing = [key for key in ("config", *IDENTITY) if not isinstance(saved, dict) or key not in saved]
+    if missing:
+        raise UsageError(f"--resume {run_dir}: {path} is not a run record (it lacks {', '.join(missing)})")
+    return saved
+
+
 def _load_saved(run_dir: pathlib.Path) -> tuple:
     """The saved run record of `run_dir` and its CERLConfig."""
-    try:
-        saved = json.loads((run_dir / "config.json").read_text())
-    except FileNotFoundError:
-        raise UsageError(f"--resume {run_dir}: no config.json there") from None
+    saved = _read_record(run_dir)
     unknown = set(saved["config"]) - {f.name for f in dataclasses.fields(CERLConfig)}
     if unknown:
         raise UsageError(f"--resume {run_dir}: the saved config has fields CERLConfig lacks: {sorted(unknown)}")
-    return saved, CERLConfig(**saved["config"])
+    try:
+        return saved, CERLConfig(**saved["config"])
+    except (TypeError, ValueError) as error:
+        raise UsageError(f"--resume {run_dir}: the saved config is invalid: {error}") from None
 
 
 def _differences(plan: Plan, saved: dict, saved_config: CERLConfig) -> list:
@@ -266,7 +290,7 @@ def prepare(args) -> Plan:
             return getattr(args, name)
         if name in preset_run:
             return preset_run[name]
-        return saved[name] if saved else default
+        return saved.get(name, default) if saved else default
 
     task = setting("task", args.default_task)
     valid_backends = envs.TASK_BACKENDS[task]
@@ -484,13 +508,64 @@ def _save(manager, generation: int, states, progress: dict):
         state=ocp.args.StandardSave(_without_empty(states)), progress=ocp.args.JsonSave(progress)))
 
 
-def _restore(manager, target) -> tuple:
-    """The latest checkpoint's states (structured as `target`) and progress record."""
-    restored = manager.restore(manager.latest_step(), args=ocp.args.Composite(
+def _restore(manager, step: int, target, members: list) -> tuple:
+    """Checkpoint `step`'s states (structured as `target`) and progress record."""
+    restored = manager.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(_without_empty(target)), progress=ocp.args.JsonRestore()))
     states = jax.tree.map(lambda r, t: None if t is None else jnp.zeros(t.shape, t.dtype) if t.size == 0 else r,
                           restored.state, target, is_leaf=lambda x: x is None)
-    return states, dict(restored.progress)
+    progress = dict(restored.progress)
+    if not isinstance(progress.get("rows"), int) or len(progress.get("last_champion", ())) != len(members):
+        raise ValueError(f"its progress record is malformed: {progress}")
+    return states, progress
+
+
+def _step_path(run_dir: pathlib.Path, step: int) -> pathlib.Path:
+    return run_dir / "checkpoints" / str(step)
+
+
+def _reason(error: Exception) -> str:
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0][:300] if lines else 'no message'}"
+
+
+def _set_aside(run_dir: pathlib.Path, steps: list):
+    """Moves unrestorable checkpoints to corrupt_checkpoints/, where they no longer count as checkpoints."""
+    folder = run_dir / "corrupt_checkpoints"
+    folder.mkdir(exist_ok=True)
+    for step in steps:
+        target, copy = folder / str(step), 1
+        while target.exists():
+            target, copy = folder / f"{step}-{copy}", copy + 1
+        shutil.move(str(_step_path(run_dir, step)), str(target))
+        print(f"warning: moved the unrestorable checkpoint of generation {step} to {target}", file=sys.stderr)
+
+
+def _newest_restorable(run_dir: pathlib.Path, target, members: list) -> tuple:
+    """(states and progress of the newest checkpoint that restores or None, [(step, reason) of newer ones])."""
+    manager, failed = _checkpoint_manager(run_dir), []
+    try:
+        for step in sorted(manager.all_steps(), reverse=True):
+            try:
+                return _restore(manager, step, target, members), failed
+            except Exception as error:  # orbax and tensorstore raise many kinds on damaged files
+                failed.append((step, _reason(error)))
+                print(f"warning: cannot restore checkpoint {_step_path(run_dir, step)} "
+                      f"({failed[-1][1]}); trying the one before", file=sys.stderr, flush=True)
+        return None, failed
+    finally:
+        manager.close()
+
+
+def restore_latest(run_dir: pathlib.Path, target, members: list) -> tuple:
+    """States and progress of the newest checkpoint that restores; newer, corrupt ones are set aside.
+    Raises CheckpointError, naming each checkpoint and its fault, when none restores."""
+    restored, failed = _newest_restorable(run_dir, target, members)
+    if restored is None:
+        listed = "; ".join(f"{_step_path(run_dir, s)}: {why}" for s, why in failed) or "none found"
+        raise CheckpointError(f"--resume {run_dir}: no checkpoint can be restored ({listed})")
+    _set_aside(run_dir, [step for step, _ in failed])
+    return restored
 
 
 def _summary(plan: Plan, states, progress: dict, timing: dict) -> dict:
@@ -521,13 +596,13 @@ def execute(plan: Plan) -> dict:
     start = time.perf_counter()
     config, members = plan.config, plan.members
     task = _task(plan.task, plan.backend, config.max_episode_steps)
-    plan.run_dir.mkdir(parents=True, exist_ok=True)
-    _write_json(plan.run_dir / "config.json", plan.record())
-    manager = _checkpoint_manager(plan.run_dir, plan.keep_checkpoints, create=True)
     if plan.resume:
-        states, progress = _restore(manager, _restore_target(config, task, members))
+        states, progress = restore_latest(plan.run_dir, _restore_target(config, task, members), members)
     else:
         states, progress = _initial_states(config, task, members), dict(rows=0, last_champion=[None] * len(members))
+    plan.run_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(plan.run_dir / "config.json", plan.record())
+    manager = _checkpoint_manager(plan.run_dir, plan.keep_checkpoints, writable=True)
     states = _distinct_buffers(states)
     steps = np.asarray(jax.device_get(states.env_steps))
     generation = saved_generation = int(np.max(jax.device_get(states.generation)))
@@ -591,5 +666,5 @@ def main(task_name: str, total_steps: int, description: str | None = None, prese
         parser.error(str(error))
     try:
         return execute(plan)
-    except NonFiniteError as error:
+    except (NonFiniteError, CheckpointError) as error:
         raise SystemExit(f"error: {error}")

@@ -1,6 +1,7 @@
 """The portfolio: TD3 learners (Algorithm 1) that differ in discount, updated as one update vmapped over them."""
 from __future__ import annotations
 
+import functools
 from typing import Any, Sequence
 
 import jax
@@ -57,6 +58,7 @@ def init_learner(key, gamma, networks: Networks, obs_size: int, config: CERLConf
         value=jnp.zeros((), jnp.float32), count=jnp.zeros((), jnp.int32))
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
 def init_portfolio(key, networks: Networks, obs_size: int, config: CERLConfig,
                    gammas: Sequence[float] | jax.Array | None = None) -> LearnerState:
     """Learners for the given gammas (default: config.gammas), stacked on a leading axis."""

@@ -177,3 +177,19 @@ def test_nonfinite_transitions_are_flagged_or_dropped():
         else:
             assert flags["transitions"] and flags["returns"]
             assert int(state.buffer.size) == int(m.generation_steps)
+
+
+def test_integration_on_a_real_brax_task():
+    """Two generations of CERL on brax hopper (MJX physics) with tiny settings: finite, counted, buffered."""
+    task = envs.make("hopper", max_episode_steps=20)
+    config = CONFIG.replace(pop_size=4, rollout_size=2, test_episodes=1, buffer_capacity=400)
+    state = cerl.init(jax.random.PRNGKey(0), config, task)
+    run = jax.jit(lambda s: cerl.run(s, config, task, 2))
+    state, m = run(state)
+    assert not np.any(m.nonfinite)
+    assert int(state.env_steps) == int(np.sum(m.generation_steps)) > 0
+    assert int(state.buffer.size) == min(int(state.env_steps), config.buffer_capacity)
+    assert np.all(m.generation_steps <= (config.pop_size + config.rollout_size) * 20)
+    assert np.all(np.isfinite(m.champion_score)) and np.all(np.isfinite(m.fitness))
+    stored = state.buffer.data.action[: int(state.buffer.size)]
+    assert np.all(np.abs(stored) <= 1.0 + 1e-6)  # hopper's actuators are bounded by +-1
