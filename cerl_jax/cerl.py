@@ -92,6 +92,11 @@ def task_networks(task, config: CERLConfig) -> Networks:
                          config.action_squash)
 
 
+def episode_limit(config: CERLConfig, task) -> int:
+    """Episodes end after the shorter of the task's and the config's step limits."""
+    return min(task.max_episode_steps, config.max_episode_steps)
+
+
 def example_transition(task) -> replay.Transition:
     obs = jnp.zeros((task.obs_size,), jnp.float32)
     return replay.Transition(obs, jnp.zeros((task.action_size,), jnp.float32), jnp.zeros((), jnp.float32), obs,
@@ -159,7 +164,8 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
         n_tested = jax.tree.leaves(tested)[0].shape[0]
         actors = _concat(actors, rollout.repeat_actors(tested, n_test))
         noise = jnp.concatenate([noise, jnp.zeros(n_tested * n_test)])
-    episodes = rollout.run_episodes(task, networks, actors, k_roll, noise, collect=(k + b) if q else False)
+    episodes = rollout.run_episodes(task, networks, actors, k_roll, noise, collect=(k + b) if q else False,
+                                    max_steps=episode_limit(config, task))
     fitness, slot_scores = episodes.returns[:k], episodes.returns[k:k + b]
     generation_steps = jnp.sum(episodes.lengths[:k + b])
     if config.concurrent_test:
@@ -210,7 +216,8 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
 
     if not config.concurrent_test:
         # Test this generation's champion and the updated learner actors without noise.
-        scores, _ = champion.test(task, networks, _tested_actors(champion_actor, learners, config), k_test, n_test)
+        scores, _ = champion.test(task, networks, _tested_actors(champion_actor, learners, config), k_test, n_test,
+                                  episode_limit(config, task))
         tested_at = env_steps
     champion_score, learner_test = _split_test_scores(scores, config)
     if k:

@@ -64,7 +64,7 @@ class CERLConfig:
     # True: the previous generation's champion and the learners are tested in the same batch as this
     # generation's rollouts (as the original's parallel test workers); False: a separate test after learning.
     concurrent_test: bool = True
-    max_episode_steps: int = 1000
+    max_episode_steps: int = 1000  # episodes end after this many steps or the task's own limit, whichever is less
 
     def __post_init__(self):
         object.__setattr__(self, "gammas", tuple(float(g) for g in self.gammas))

@@ -28,17 +28,18 @@ class Rollout:
         return flat, self.valid.reshape(-1)
 
 
-def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool | int = True) -> Rollout:
+def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool | int = True,
+                 max_steps: int | None = None) -> Rollout:
     """One episode for each of the N stacked `actors`, with Gaussian action noise of std `noise_std` (N,).
 
     Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination or
-    after `task.max_episode_steps` (truncation); the loop stops as soon as every episode has ended. `collect`
+    after `max_steps` (default `task.max_episode_steps`: truncation); the loop stops as soon as every episode has ended. `collect`
     records the transitions of every env (True), of none (False) or of the first `collect` envs (an int).
     """
     num_envs = jax.tree.leaves(actors)[0].shape[0]
     num_record = num_envs if collect is True else int(collect)
     collect = num_record > 0
-    max_steps = task.max_episode_steps
+    max_steps = task.max_episode_steps if max_steps is None else max_steps
     reset_key, noise_key = jax.random.split(key)
     env_state = jax.vmap(task.reset)(jax.random.split(reset_key, num_envs))
     noise_std = jnp.broadcast_to(jnp.asarray(noise_std, jnp.float32), (num_envs,))
@@ -90,8 +91,9 @@ def repeat_actors(actors, episodes: int):
     return jax.tree.map(lambda x: jnp.repeat(x, episodes, axis=0), actors)
 
 
-def evaluate(task, networks: Networks, actors, key, episodes: int):
+def evaluate(task, networks: Networks, actors, key, episodes: int, max_steps: int | None = None):
     """Mean noise-free return of each of the M stacked actors over `episodes` episodes: shape (M,)."""
     num_actors = jax.tree.leaves(actors)[0].shape[0]
-    result = run_episodes(task, networks, repeat_actors(actors, episodes), key, 0.0, collect=False)
+    result = run_episodes(task, networks, repeat_actors(actors, episodes), key, 0.0, collect=False,
+                          max_steps=max_steps)
     return result.returns.reshape(num_actors, episodes).mean(axis=1), result.env_steps
