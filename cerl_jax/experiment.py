@@ -250,7 +250,8 @@ def _read_record(run_dir: pathlib.Path) -> dict:
         raise UsageError(f"--resume {run_dir}: no config.json there; is it a run folder?") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise UsageError(f"--resume {run_dir}: cannot read {path}: {error}") from None
-    missing = [key for key in ("config", *IDENTITY) if not isinstance(saved, dict) or key not in saved]
+    keys = ("config", *IDENTITY)
+    missing = [key for key in keys if key not in saved] if isinstance(saved, dict) else list(keys)
     if missing:
         raise UsageError(f"--resume {run_dir}: {path} is not a run record (it lacks {', '.join(missing)})")
     return saved

@@ -77,17 +77,15 @@ def runs(tmp_path_factory):
     try:
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
             killed_at = pool.submit(kill_after_checkpoints, process, killed)
-            start = time.perf_counter()
             summary = run_main(FLAGS + ["--run_dir", str(reference)])
-            reference_s = time.perf_counter() - start
             killed_at = killed_at.result()
     finally:
         process.kill()
-    return types.SimpleNamespace(reference=reference, summary=summary, reference_s=reference_s, killed=killed,
-                                 killed_at=killed_at, returncode=process.returncode, log=root / "killed.log")
+    return types.SimpleNamespace(reference=reference, summary=summary, killed=killed, killed_at=killed_at,
+                                 returncode=process.returncode, log=root / "killed.log")
 
 
-def resumed_copy(runs, tmp_path) -> pathlib.Path:
+def damageable_copy(runs, tmp_path) -> pathlib.Path:
     """A copy of the uninterrupted run folder, to damage and resume."""
     run_dir = tmp_path / "run"
     shutil.copytree(runs.reference, run_dir)
@@ -120,7 +118,7 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(runs):
 
 def test_an_unfinished_checkpoint_write_is_ignored_and_removed(runs, tmp_path, capsys):
     """A kill while orbax writes the last checkpoint leaves its temporary folder: resume uses the one before."""
-    run_dir = resumed_copy(runs, tmp_path)
+    run_dir = damageable_copy(runs, tmp_path)
     last = finished_steps(run_dir)[-1]
     unfinished = run_dir / "checkpoints" / f"{last}{TMP_SUFFIX}"
     (run_dir / "checkpoints" / str(last)).rename(unfinished)
@@ -133,7 +131,7 @@ def test_an_unfinished_checkpoint_write_is_ignored_and_removed(runs, tmp_path, c
 
 
 def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(runs, tmp_path, capsys):
-    run_dir = resumed_copy(runs, tmp_path)
+    run_dir = damageable_copy(runs, tmp_path)
     last = finished_steps(run_dir)[-1]
     truncate_half(biggest_file(run_dir / "checkpoints" / str(last) / "state"))
     tear_last_row(run_dir)
@@ -145,7 +143,7 @@ def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(runs, tmp_path
 
 
 def test_no_restorable_checkpoint_stops_naming_each(runs, tmp_path, capsys):
-    run_dir = resumed_copy(runs, tmp_path)
+    run_dir = damageable_copy(runs, tmp_path)
     before, after = finished_steps(run_dir)
     (run_dir / "checkpoints" / str(before) / "progress" / "metadata").unlink()
     truncate_half(biggest_file(run_dir / "checkpoints" / str(after) / "state"))
