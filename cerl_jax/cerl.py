@@ -148,6 +148,37 @@ def _split_test_scores(scores, config: CERLConfig):
     return jnp.max(scores), scores
 
 
+def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_steps, keys, config: CERLConfig,
+                    networks: Networks):
+    """Algorithm 2's learner part: values and counts, the shared buffer, the updates, the next allocation."""
+    k, b = config.pop_size, config.rollout_size
+    train_key, alloc_key = keys
+    learners = state.portfolio
+    slot_scores = episodes.returns[k:k + b]
+    if config.drop_nonfinite_transitions:  # a non-finite return leaves the learner's value unchanged
+        slot_scores = jnp.where(jnp.isfinite(slot_scores), slot_scores, learners.value[state.allocation])
+    values, counts = allocation.update_values(learners.value, learners.count, state.allocation, slot_scores,
+                                              state.hparams.value_alpha)
+    learners = learners.replace(value=values, count=counts)
+    # Every step of every actor enters the shared buffer.
+    transitions, valid = episodes.flat_transitions()
+    finite_rows = _finite_rows(transitions)
+    bad_rows = jnp.sum(valid & ~finite_rows)
+    if config.drop_nonfinite_transitions:
+        valid = valid & finite_rows
+    buffer = replay.add(state.buffer, transitions, valid)
+    # As many updates per learner as env steps were taken, once the buffer holds enough batches.
+    ready = buffer.size > config.min_buffer_size
+    owed = jnp.where(ready, state.update_debt + generation_steps * config.updates_per_step, 0.0)
+    cycles = jnp.floor(owed / config.policy_delay).astype(jnp.int32)
+    learners, info = portfolio.train(learners, buffer, train_key, cycles, networks, config)
+    # Recompute the allocation by UCB for the next generation.
+    new_allocation = allocation.sample_allocation(alloc_key, learners.value, learners.count, state.hparams.ucb_c, b)
+    return learners, buffer, new_allocation, dict(
+        info=info, updates=cycles * config.policy_delay, update_debt=owed - cycles * config.policy_delay,
+        bad_rows=bad_rows, slot_scores=slot_scores)
+
+
 def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, Metrics]:
     """One generation of Algorithm 2, jit-compilable; `config` and `task` are static."""
     networks = task_networks(task, config)
@@ -166,45 +197,26 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
         noise = jnp.concatenate([noise, jnp.zeros(n_tested * n_test)])
     episodes = rollout.run_episodes(task, networks, actors, k_roll, noise, collect=(k + b) if q else False,
                                     max_steps=episode_limit(config, task))
-    fitness, slot_scores = episodes.returns[:k], episodes.returns[k:k + b]
+    fitness = episodes.returns[:k]
     generation_steps = jnp.sum(episodes.lengths[:k + b])
     if config.concurrent_test:
         scores = episodes.returns[k + b:].reshape(n_tested, n_test).mean(axis=1)
         tested_at = state.env_steps
 
     # Rank, keep elites, select, cross over, mutate.
+    champion_actor = state.champion
     if k:
         champion_actor = champion.select(pop, fitness)
         pop, inherited = population.evolve(k_evo, pop, fitness, config)
-    else:
-        champion_actor = state.champion
 
+    # The portfolio learns from the shared buffer; the resource manager reallocates the rollouts.
+    zeros_q = jnp.zeros((q,), jnp.float32)
+    learn = dict(info=portfolio.UpdateInfo(zeros_q, zeros_q, zeros_q), updates=jnp.zeros((), jnp.int32),
+                 update_debt=state.update_debt, bad_rows=jnp.zeros((), jnp.int32), slot_scores=zeros_q[:0])
+    new_allocation = state.allocation
     if q:
-        # Each learner's value and rollout count from its noisy rollouts.
-        if config.drop_nonfinite_transitions:  # a non-finite return leaves the learner's value unchanged
-            slot_scores = jnp.where(jnp.isfinite(slot_scores), slot_scores, learners.value[state.allocation])
-        values, counts = allocation.update_values(learners.value, learners.count, state.allocation, slot_scores,
-                                                  state.hparams.value_alpha)
-        learners = learners.replace(value=values, count=counts)
-        # Every step of every actor enters the shared buffer.
-        transitions, valid = episodes.flat_transitions()
-        finite_rows = _finite_rows(transitions)
-        bad_rows = jnp.sum(valid & ~finite_rows)
-        if config.drop_nonfinite_transitions:
-            valid = valid & finite_rows
-        buffer = replay.add(buffer, transitions, valid)
-        # As many updates per learner as env steps were taken, once the buffer holds enough batches.
-        ready = buffer.size > config.min_buffer_size
-        owed = jnp.where(ready, state.update_debt + generation_steps * config.updates_per_step, 0.0)
-        cycles = jnp.floor(owed / config.policy_delay).astype(jnp.int32)
-        learners, info = portfolio.train(learners, buffer, k_train, cycles, networks, config)
-        update_debt = owed - cycles * config.policy_delay
-        # Recompute the allocation by UCB for the next generation.
-        new_allocation = allocation.sample_allocation(k_alloc, learners.value, learners.count,
-                                                      state.hparams.ucb_c, b)
-    else:
-        cycles, update_debt, new_allocation = jnp.zeros((), jnp.int32), state.update_debt, state.allocation
-        bad_rows = jnp.zeros((), jnp.int32)
+        learners, buffer, new_allocation, learn = _portfolio_step(state, episodes, generation_steps,
+                                                                  (k_train, k_alloc), config, networks)
 
     gen = state.generation + 1
     env_steps = state.env_steps + generation_steps
@@ -228,28 +240,28 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
     improved = champion_score > state.best_score
     best_actor = jax.tree.map(lambda n, o: jnp.where(improved, n, o), tested_champion, state.best_actor)
 
-    zeros_q = jnp.zeros((q,), jnp.float32)
-    slot_mean = (jax.ops.segment_sum(slot_scores, state.allocation, q) /
-                 jnp.maximum(jnp.bincount(state.allocation, length=q), 1)) if q else zeros_q
+    dropping = config.drop_nonfinite_transitions
     nan = jnp.float32(jnp.nan)
     metrics = Metrics(
         generation=gen, env_steps=env_steps, generation_steps=generation_steps, champion_score=champion_score,
         champion_steps=tested_at, pop_max=jnp.max(fitness) if k else nan, pop_mean=jnp.mean(fitness) if k else nan,
-        fitness=fitness, buffer_size=buffer.size if q else jnp.zeros((), jnp.int32),
-        updates=cycles * config.policy_delay, learner_value=learners.value if q else zeros_q,
+        fitness=fitness, buffer_size=buffer.size if q else jnp.zeros((), jnp.int32), updates=learn["updates"],
+        learner_value=learners.value if q else zeros_q,
         learner_count=learners.count if q else zeros_q.astype(jnp.int32),
         learner_share=allocation.allocation_shares(state.allocation, q) if q else zeros_q,
-        learner_test=learner_test if q else zeros_q, learner_rollout_return=slot_mean,
-        critic_loss=info.critic_loss if q else zeros_q, actor_loss=info.actor_loss if q else zeros_q,
+        learner_test=learner_test if q else zeros_q,
+        learner_rollout_return=(jax.ops.segment_sum(learn["slot_scores"], state.allocation, q) /
+                                jnp.maximum(jnp.bincount(state.allocation, length=q), 1)) if q else zeros_q,
+        critic_loss=learn["info"].critic_loss, actor_loss=learn["info"].actor_loss,
         nonfinite=jnp.stack([
-            (bad_rows > 0) & (not config.drop_nonfinite_transitions),
-            ~jnp.all(jnp.isfinite(episodes.returns)) & (not config.drop_nonfinite_transitions),
-            ~_all_finite((info.critic_loss, info.actor_loss) if q else ()),
+            (learn["bad_rows"] > 0) & (not dropping),
+            ~jnp.all(jnp.isfinite(episodes.returns)) & (not dropping),
+            ~_all_finite((learn["info"].critic_loss, learn["info"].actor_loss)),
             ~_all_finite(pop), ~_all_finite(learners)]),
-        dropped_transitions=bad_rows if config.drop_nonfinite_transitions else jnp.zeros((), jnp.int32))
+        dropped_transitions=learn["bad_rows"] if dropping else jnp.zeros((), jnp.int32))
     new_state = state.replace(
         population=pop, portfolio=learners, buffer=buffer, allocation=new_allocation, key=key, generation=gen,
-        env_steps=env_steps, update_debt=update_debt, champion=champion_actor, best_actor=best_actor,
+        env_steps=env_steps, update_debt=learn["update_debt"], champion=champion_actor, best_actor=best_actor,
         best_score=jnp.maximum(state.best_score, champion_score))
     return new_state, metrics
 
