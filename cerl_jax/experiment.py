@@ -23,14 +23,14 @@ import tensorboardX
 import tqdm
 
 import envs
-from cerl_jax import baselines, cerl, sweep
+from cerl_jax import baselines, cerl, distribute, sweep
 from cerl_jax.config import CERLConfig
 
 DEFAULT_SEEDS = (2018, 2019, 2020, 2021, 2022)
 # Settings that define a run: a resumed run must keep them.
 IDENTITY = ("task", "backend", "algo", "baseline_gamma", "seeds", "sweep")
 # Settings that only steer a run: a resumed run may change them (unset, they keep the saved values).
-CONTROL_DEFAULTS = dict(generations_per_call=1, checkpoint_every=20, keep_checkpoints=3)
+CONTROL_DEFAULTS = dict(generations_per_call=1, checkpoint_every=20, keep_checkpoints=3, devices=1)
 
 
 class UsageError(ValueError):
@@ -102,6 +102,11 @@ def _flag_type(hint):
     return hint
 
 
+def _device_count(text: str) -> int:
+    """`all` (every visible device) or a positive integer."""
+    return len(jax.devices()) if text.strip().lower() == "all" else int(text)
+
+
 def _show(value) -> str:
     if isinstance(value, bool):
         return str(value).lower()
@@ -166,6 +171,8 @@ def parser_for(task_name: str, total_steps: int, description: str | None = None,
                      help=f"generations between checkpoints (default: {CONTROL_DEFAULTS['checkpoint_every']})")
     run.add_argument("--keep_checkpoints", type=int,
                      help=f"checkpoints kept (default: {CONTROL_DEFAULTS['keep_checkpoints']})")
+    run.add_argument("--devices", type=_device_count, metavar="N|all",
+                     help="devices the sweep members are spread over (default: 1; all: every visible device)")
     presets = (SMALL, *presets)
     for preset in presets:
         run.add_argument(f"--{preset.name}", action="store_true", help=preset.help)
@@ -212,6 +219,7 @@ class Plan:
     generations_per_call: int
     checkpoint_every: int
     keep_checkpoints: int
+    devices: int
     run_dir: pathlib.Path
     resume: bool
 
@@ -313,6 +321,10 @@ def prepare(args) -> Plan:
     for name, value in dict(total_steps=total_steps, **control).items():
         if value < 1:
             raise UsageError(f"--{name} must be >= 1, got {value}")
+    try:
+        distribute.check_divisible(len(members), distribute.member_mesh(control["devices"]))
+    except ValueError as error:
+        raise UsageError(f"--devices: {error}") from None
 
     if resume:
         if args.run_dir and pathlib.Path(args.run_dir).resolve() != resume.resolve():
@@ -488,13 +500,17 @@ def _distinct_buffers(tree):
 _PROGRAMS = {}
 
 
-def _compile(config: CERLConfig, task, generations: int, states):
-    """The compiled, state-donating call of `generations` generations of every member, and its compile time."""
+def _compile(config: CERLConfig, task, generations: int, states, mesh=None):
+    """The compiled, state-donating call of `generations` generations of every member, and its compile time;
+    with a mesh, each device advances its own block of members."""
     key = (config, task, generations, jax.tree.structure(states),
-           tuple((x.shape, x.dtype) for x in jax.tree.leaves(states)))
+           tuple((x.shape, x.dtype) for x in jax.tree.leaves(states)), mesh)
     if key not in _PROGRAMS:
         start = time.perf_counter()
-        step = jax.jit(lambda s: sweep.run(s, config, task, generations), donate_argnums=0)
+        if mesh is None:
+            step = jax.jit(lambda s: sweep.run(s, config, task, generations), donate_argnums=0)
+        else:
+            step = distribute.run_program(config, task, generations, mesh)
         _PROGRAMS[key] = step.lower(states).compile(), time.perf_counter() - start
     return _PROGRAMS[key]
 
@@ -605,6 +621,9 @@ def execute(plan: Plan) -> dict:
     _write_json(plan.run_dir / "config.json", plan.record())
     manager = _checkpoint_manager(plan.run_dir, plan.keep_checkpoints, writable=True)
     states = _distinct_buffers(states)
+    mesh = distribute.member_mesh(plan.devices) if plan.devices > 1 else None
+    if mesh is not None:
+        states = distribute.shard(states, mesh)
     steps = np.asarray(jax.device_get(states.env_steps))
     generation = saved_generation = int(np.max(jax.device_get(states.generation)))
     log = MetricsLog(plan.run_dir, members, progress["rows"], generation)
@@ -613,7 +632,7 @@ def execute(plan: Plan) -> dict:
     try:
         while steps.min() < plan.total_steps:
             if program is None:
-                program, compile_s = _compile(config, task, plan.generations_per_call, states)
+                program, compile_s = _compile(config, task, plan.generations_per_call, states, mesh)
                 print(f"compiled {plan.generations_per_call} generation(s) x {len(members)} member(s) "
                       f"in {compile_s:.1f}s", flush=True)
                 bar = tqdm.tqdm(total=plan.total_steps, initial=int(min(steps.min(), plan.total_steps)),

@@ -236,3 +236,26 @@ def test_nonfinite_values_stop_the_run_and_keep_the_last_good_checkpoint(tmp_pat
     bad_generation = int(__import__("re").search(r"at generation (\d+)", str(error.value)).group(1))
     saved = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
     assert saved and max(saved) < bad_generation
+
+
+def test_devices_spread_the_sweep_and_give_the_single_device_results(full_run, tmp_path):
+    """--devices 4 runs one of the 4 sweep members on each (host) device; the metrics equal the 1-device run."""
+    import jax
+
+    assert len(jax.devices()) == 4, "tests/conftest.py provides 4 CPU devices"
+    run_dir, _ = full_run
+    spread = tmp_path / "spread"
+    run_main(TINY + ["--run_dir", str(spread), "--devices", "all"])
+    single, many = read_rows(run_dir), read_rows(spread)
+    assert len(single) == len(many) and [r.keys() for r in single][0] == [r.keys() for r in many][0]
+    for a, b in zip(single, many):
+        np.testing.assert_allclose([float(v) for v in a.values()], [float(v) for v in b.values()],
+                                   rtol=1e-5, atol=1e-5)
+    assert json.loads((spread / "config.json").read_text())["devices"] == 4
+
+
+def test_devices_must_divide_the_sweep(tmp_path, capsys, no_execute):
+    with pytest.raises(SystemExit):
+        run_main(TINY + ["--run_dir", str(tmp_path / "x"), "--devices", "3"])
+    err = capsys.readouterr().err
+    assert "--devices" in err and "evenly" in err
