@@ -138,12 +138,9 @@ class CERLConfig:
         number("exploration_noise", 0.0, allowed="noise must be >= 0")
         if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):
             _fail("hidden_sizes", self.hidden_sizes, "must be a non-empty tuple of positive layer widths")
-        if not isinstance(self.bootstrap_truncation, bool):
-            _fail("bootstrap_truncation", self.bootstrap_truncation, "must be True or False")
-        if not isinstance(self.drop_nonfinite_transitions, bool):
-            _fail("drop_nonfinite_transitions", self.drop_nonfinite_transitions, "must be True or False")
-        if not isinstance(self.concurrent_test, bool):
-            _fail("concurrent_test", self.concurrent_test, "must be True or False")
+        for name in ("bootstrap_truncation", "drop_nonfinite_transitions", "concurrent_test"):
+            if not isinstance(getattr(self, name), bool):
+                _fail(name, getattr(self, name), "must be True or False")
         if self.action_squash not in ACTION_SQUASHES:
             _fail("action_squash", self.action_squash, f"must be one of {ACTION_SQUASHES}")
         number("updates_per_step", 0.0, allowed="must be >= 0")

@@ -109,9 +109,7 @@ def test_sequential_test_scores_this_generations_champion():
     before = state
     state, m = step_fn(config)(state)
     assert int(m.champion_steps) == int(m.env_steps)
-    # The tested champion is the fittest member, so its noise-free test on the same task scores like it.
-    from cerl_jax import champion
-    nets = cerl.task_networks(TASK, config)
+    # The champion tested after learning is this generation's fittest member.
     best = jax.tree.map(lambda x: x[int(np.argmax(m.fitness))], before.population)
     assert leaves_equal(state.champion, best)
     assert np.isfinite(float(m.champion_score)) and m.learner_test.shape == (config.num_learners,)
