@@ -1,4 +1,4 @@
-"""Champion score against env steps: mean and 95% confidence interval over seeds, one curve per run folder."""
+"""Champion score against env steps (mean and 95% CI over seeds, one curve per run folder) and allocation table."""
 import argparse
 import csv
 import json
@@ -64,17 +64,53 @@ def plot(run_dirs, out: str, metric: str = "champion_score"):
     plt.close(figure)
 
 
+def allocation_rates(run_dir: pathlib.Path):
+    """(gammas, per-seed cumulative allocation rates): each learner's share of all rollouts at the run's end."""
+    record = json.loads((run_dir / "config.json").read_text())
+    gammas = record["config"]["gammas"]
+    last = {}
+    with open(run_dir / "metrics.csv", newline="") as file:
+        for row in csv.DictReader(file):
+            last[int(row["member"])] = row
+    counts = np.array([[float(row[f"learner_count_{i}"]) for i in range(len(gammas))] for row in last.values()])
+    return gammas, counts / np.maximum(counts.sum(axis=1, keepdims=True), 1)
+
+
+def allocation_table(run_dirs) -> str:
+    """Markdown table (the paper's Table 1): mean +- std over seeds of each learner's cumulative share."""
+    lines = []
+    for run_dir in map(pathlib.Path, run_dirs):
+        gammas, rates = allocation_rates(run_dir)
+        if not gammas:
+            continue
+        task = json.loads((run_dir / "config.json").read_text())["task"]
+        if not lines:
+            lines = ["| task | " + " | ".join(f"gamma {g}" for g in gammas) + " |",
+                     "| --- |" + " --- |" * len(gammas)]
+        cells = [f"{m:.2f} +- {s:.2f}" for m, s in zip(rates.mean(0), rates.std(0))]
+        lines.append(f"| {task} ({run_dir.name}, {len(rates)} seed(s)) | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders written by the experiments")
-    parser.add_argument("--out", required=True, metavar="FILE.png", help="image to write")
+    parser.add_argument("--out", metavar="FILE.png", help="image to write")
+    parser.add_argument("--allocation_table", metavar="FILE.md",
+                        help="also write each learner's cumulative share of the rollouts (the paper's Table 1)")
     parser.add_argument("--metric", default="champion_score", help="metrics.csv column to plot (default: %(default)s)")
     args = parser.parse_args(argv)
     for run_dir in args.run_dirs:
         if not (pathlib.Path(run_dir) / "metrics.csv").exists():
             parser.error(f"{run_dir} holds no metrics.csv")
-    plot(args.run_dirs, args.out, args.metric)
-    print(f"wrote {args.out}")
+    if not (args.out or args.allocation_table):
+        parser.error("give --out FILE.png, --allocation_table FILE.md or both")
+    if args.out:
+        plot(args.run_dirs, args.out, args.metric)
+        print(f"wrote {args.out}")
+    if args.allocation_table:
+        pathlib.Path(args.allocation_table).write_text(allocation_table(args.run_dirs))
+        print(f"wrote {args.allocation_table}")
 
 
 if __name__ == "__main__":

@@ -209,6 +209,20 @@ def test_plot(full_run, tmp_path):
     out = tmp_path / "curves.png"
     plot.main([str(full_run[0]), "--out", str(out)])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The allocation table: each learner's share of all rollouts at the end, from the learner_count columns.
+    gammas, rates = plot.allocation_rates(full_run[0])
+    last = {}
+    with open(full_run[0] / "metrics.csv") as file:
+        for row in csv.DictReader(file):
+            last[row["member"]] = [int(row[f"learner_count_{i}"]) for i in range(len(gammas))]
+    expected = np.array([np.array(c) / sum(c) for c in last.values()])
+    np.testing.assert_allclose(rates, expected)
+    np.testing.assert_allclose(rates.sum(1), 1.0)
+    table = tmp_path / "allocation.md"
+    plot.main([str(full_run[0]), "--allocation_table", str(table)])
+    text = table.read_text()
+    assert text.splitlines()[0].count("gamma") == len(gammas)
+    assert f"{expected.mean(0)[0]:.2f} +- {expected.std(0)[0]:.2f}" in text
 
 
 def test_scripts_help():

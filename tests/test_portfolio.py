@@ -161,3 +161,67 @@ def test_train_runs_traced_number_of_cycles_and_vmaps_over_seeds():
     one = run(jax.tree.map(lambda x: x[1], seeds), keys[1], 2)
     for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[1], swept)), jax.tree.leaves(one)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def plain_td3_step(p, batch, noise_key, gamma, do_actor, config):
+    """Straightforward TD3 step on unstacked networks: separate critics, one optax Adam per network."""
+    import optax
+    actor_m, critic_m = NETS.actor, NETS.critic
+    act = lambda params, s: NETS.act(params, s)
+    q = lambda params, s, a: critic_m.apply(params, jnp.concatenate([s, a], -1))[..., 0]
+    half = (HIGH - LOW) / 2
+    eps = jnp.clip(config.target_noise * jax.random.normal(noise_key, batch.action.shape),
+                   -config.target_noise_clip, config.target_noise_clip) * half
+    a2 = jnp.clip(act(p["ta"], batch.next_obs) + eps, LOW, HIGH)
+    y = batch.reward + gamma * (1.0 - batch.terminated) * jnp.minimum(q(p["tq1"], batch.next_obs, a2),
+                                                                     q(p["tq2"], batch.next_obs, a2))
+    adam = optax.adam(config.critic_lr)
+    for name in ("q1", "q2"):
+        grads = jax.grad(lambda w: jnp.mean((q(w, batch.obs, batch.action) - y) ** 2))(p[name])
+        updates, p["o" + name] = adam.update(grads, p["o" + name], p[name])
+        p[name] = optax.apply_updates(p[name], updates)
+    soft = lambda t, o: jax.tree.map(lambda t, o: (1 - config.tau) * t + config.tau * o, t, o)
+    p["tq1"], p["tq2"] = soft(p["tq1"], p["q1"]), soft(p["tq2"], p["q2"])
+    if do_actor:
+        grads = jax.grad(lambda w: -jnp.mean(q(p["q1"], batch.obs, act(w, batch.obs))))(p["actor"])
+        updates, p["oa"] = optax.adam(config.actor_lr).update(grads, p["oa"], p["actor"])
+        p["actor"] = optax.apply_updates(p["actor"], updates)
+        p["ta"] = soft(p["ta"], p["actor"])
+    return p
+
+
+def test_train_equals_a_straightforward_td3():
+    """portfolio.train (stacked twins, vmapped learners, fused cycles) computes plain TD3 step by step."""
+    from cerl_jax import replay
+    import optax
+    config = CONFIG.replace(bootstrap_truncation=False)
+    buf = replay.init(jax.tree.map(lambda x: x[0], make_batch(jax.random.PRNGKey(0), 1)), 100)
+    buf = replay.add(buf, make_batch(jax.random.PRNGKey(1), 80), jnp.ones(80, bool))
+    gammas, cycles, key = (0.9, 0.99), 3, jax.random.PRNGKey(5)
+    port = pf.init_portfolio(jax.random.PRNGKey(0), NETS, OBS, config, gammas)
+    out, _ = jax.jit(lambda p: pf.train(p, buf, key, cycles, NETS, config))(port)
+
+    num, pd = len(gammas), config.policy_delay
+    for i in range(num):
+        one = jax.tree.map(lambda x: x[i], port)
+        twin = lambda t, j: jax.tree.map(lambda x: x[j], t)
+        p = dict(actor=one.actor, ta=one.target_actor, q1=twin(one.critic, 0), q2=twin(one.critic, 1),
+                 tq1=twin(one.target_critic, 0), tq2=twin(one.target_critic, 1))
+        p.update(oa=optax.adam(1.0).init(p["actor"]), oq1=optax.adam(1.0).init(p["q1"]),
+                 oq2=optax.adam(1.0).init(p["q2"]))
+        batch_data = buf.data.replace(terminated=buf.data.terminated | buf.data.truncated)
+        buf_t = buf.replace(data=batch_data)
+        for c in range(cycles):
+            sample_key, update_key = jax.random.split(jax.random.fold_in(key, c))
+            sample_keys = jax.random.split(sample_key, num * pd)
+            noise_keys = jax.random.split(jax.random.split(update_key, num)[i], pd)
+            for j in range(pd):
+                batch = replay.sample(buf_t, sample_keys[i * pd + j], config.batch_size)
+                p = plain_td3_step(p, batch, noise_keys[j], gammas[i], j == pd - 1, config)
+        got = jax.tree.map(lambda x: x[i], out)
+        pairs = [(got.actor, p["actor"]), (got.target_actor, p["ta"]), (twin(got.critic, 0), p["q1"]),
+                 (twin(got.critic, 1), p["q2"]), (twin(got.target_critic, 1), p["tq2"])]
+        for ours, plain in pairs:
+            for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(plain)):
+                np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
+        assert int(got.steps) == cycles * pd

@@ -1,0 +1,117 @@
+"""Every performance figure in one call: the TD3 update against a reference script, the generation's compile
+time, 1 seed against 5 vmapped seeds, the replay buffer's memory and a full Humanoid run; prints a table.
+
+Usage: python benchmarks/suite.py --baseline PATH/td3_update_baseline.py [--full_steps 1000000] [--out DIR]
+"""
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CHILD_ENV = dict(os.environ)  # the measurements get the accelerator; this process only counts bytes, on the CPU
+os.environ["JAX_PLATFORMS"] = "cpu"
+
+
+def run_json(argv, log, timeout):
+    """Runs a benchmark process; returns its last JSON line (or an error record) and its wall-clock."""
+    start = time.perf_counter()
+    try:
+        done = subprocess.run([sys.executable, *map(str, argv)], cwd=ROOT, capture_output=True, text=True,
+                              timeout=timeout, env=CHILD_ENV)
+    except subprocess.TimeoutExpired:
+        return dict(error=f"timed out after {timeout}s"), time.perf_counter() - start
+    wall = time.perf_counter() - start
+    with open(log, "a") as file:
+        file.write(f"$ {' '.join(map(str, argv))}  [{wall:.1f}s, rc {done.returncode}]\n{done.stdout}\n{done.stderr}\n")
+    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+    if done.returncode or not lines:
+        return dict(error=f"exit {done.returncode}: {done.stderr.strip()[-300:]}"), wall
+    return json.loads(lines[-1]), wall
+
+
+def buffer_bytes(task_name: str, capacity: int):
+    """(bytes the ring buffer allocates, bytes its transitions need) for `capacity` transitions of the task."""
+    import jax
+    import numpy as np
+
+    import envs
+    from cerl_jax import cerl, replay
+
+    task = envs.make(task_name)
+    shapes = jax.eval_shape(lambda: replay.init(cerl.example_transition(task), capacity))
+    allocated = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(shapes))
+    one = cerl.example_transition(task)
+    needed = capacity * sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(one))
+    return allocated, needed
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--baseline", help="the reference TD3 update script to compare with (skipped if not given)")
+    p.add_argument("--scaling_steps", type=int, default=20_000, help="env steps of the 1-seed vs 5-seed runs")
+    p.add_argument("--full_steps", type=int, default=1_000_000, help="budget of the full Humanoid run (0: skip)")
+    p.add_argument("--out", default="benchmark-results", help="folder for logs, the run folder and results.json")
+    p.add_argument("--timeout", type=int, default=900, help="seconds allowed to each measurement")
+    a = p.parse_args()
+    out = pathlib.Path(a.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "suite.log"
+    rows, results = [], {}
+
+    def row(name, value):
+        rows.append((name, value))
+        print(f"{name}: {value}", flush=True)
+
+    if a.baseline:
+        base, _ = run_json([a.baseline], log, a.timeout)
+        results["baseline_update"] = base
+        row("baseline TD3 portfolio update (4 learners, 244/17, 400-300, batch 256)",
+            base.get("error") or f"{base['scan_steps_per_s']:,} scan steps/s, compile {base['compile_s']} s")
+    ours, _ = run_json([ROOT / "benchmarks" / "portfolio_update.py"], log, a.timeout)
+    results["update"] = ours
+    text = ours.get("error") or f"{ours['scan_steps_per_s']:,} scan steps/s, compile {ours['compile_s']} s"
+    if a.baseline and "error" not in ours and "error" not in results["baseline_update"]:
+        text += f": {ours['scan_steps_per_s'] / results['baseline_update']['scan_steps_per_s']:.2f}x the baseline"
+    row("portfolio.train, same sizes", text)
+
+    allocated, needed = buffer_bytes("humanoid", 1_000_000)
+    results["buffer"] = dict(allocated=allocated, needed=needed)
+    row("replay buffer, 1e6 Humanoid transitions", f"{allocated:,} bytes for {needed:,} bytes of transitions "
+        f"({100 * (allocated / needed - 1):+.4f}%)")
+
+    scaling = {}
+    for seeds in (1, 5):
+        res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--seeds", seeds, "--steps", a.scaling_steps],
+                          log, a.timeout)
+        scaling[seeds] = results[f"generation_{seeds}_seeds"] = res
+        row(f"Humanoid CERL, {seeds} seed(s) vmapped, {a.scaling_steps:,} env steps each",
+            res.get("error") or f"{res['wall_s']} s after a {res['compile_s']} s compile "
+                                f"({res['env_steps_per_s']:,} env steps/s per seed)")
+    if all("error" not in r for r in scaling.values()):
+        row("5 seeds / 1 seed wall-clock", f"{scaling[5]['wall_s'] / scaling[1]['wall_s']:.2f}x")
+
+    if a.full_steps:
+        run_dir = out / f"humanoid-{a.full_steps}"
+        res, wall = run_json([ROOT / "experiments" / "humanoid.py", "--seeds", "2018", "--total_steps", a.full_steps,
+                              "--run_dir", run_dir], log, a.timeout)
+        summary_path = run_dir / "summary.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.exists() else dict(error=res.get("error"))
+        results["full_run"] = dict(summary, process_wall_s=wall)
+        row(f"experiments/humanoid.py, 1 seed, {a.full_steps:,} env steps",
+            summary.get("error") or f"{wall:.0f} s wall-clock in all (compile {summary['compile_s']:.0f} s), "
+                                    f"{summary['env_steps_per_s']:,.0f} env steps/s, final champion "
+                                    f"{summary['members'][0]['final_champion_score']:.0f}")
+
+    results["device"] = next((r["device"] for r in results.values() if isinstance(r, dict) and "device" in r), "?")
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    print(f"\n| measurement ({results['device']}) | figure |\n| --- | --- |")
+    for name, value in rows:
+        print(f"| {name} | {value} |")
+
+
+if __name__ == "__main__":
+    main()
