@@ -262,7 +262,7 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
     new_state = state.replace(
         population=pop, portfolio=learners, buffer=buffer, allocation=new_allocation, key=key, generation=gen,
         env_steps=env_steps, update_debt=learn["update_debt"], champion=champion_actor, best_actor=best_actor,
-        best_score=jnp.maximum(state.best_score, champion_score))
+        best_score=jnp.fmax(state.best_score, champion_score))  # a NaN test score never becomes the best
     return new_state, metrics
 
 

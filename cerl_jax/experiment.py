@@ -121,8 +121,11 @@ def add_config_flags(parser: argparse.ArgumentParser) -> argparse.ArgumentParser
     defaults = CERLConfig()
     group = parser.add_argument_group("CERL hyperparameters")
     for field in dataclasses.fields(CERLConfig):
+        default = f"default: {_show(getattr(defaults, field.name))}"
+        if field.name == "drop_nonfinite_transitions":
+            default = "default: true on the mjx backend, whose physics turns NaN now and then; false elsewhere"
         group.add_argument(f"--{field.name}", type=_flag_type(hints[field.name]), default=None,
-                           metavar=field.name.upper(), help=f"default: {_show(getattr(defaults, field.name))}")
+                           metavar=field.name.upper(), help=default)
     return parser
 
 
@@ -306,6 +309,8 @@ def prepare(args) -> Plan:
     backend = setting("backend", None) or valid_backends[0]
     if backend not in valid_backends:
         raise UsageError(f"backend {backend!r} is not valid for task {task!r}; valid: {', '.join(valid_backends)}")
+    if not resume:  # MJX produces the odd NaN step (Humanoid: within 150k steps): leave those steps out
+        saved_config = CERLConfig(drop_nonfinite_transitions=backend == "mjx")
     algo = setting("algo", "cerl")
     gamma = setting("baseline_gamma", None)
     seeds = tuple(int(s) for s in setting("seeds", DEFAULT_SEEDS))

@@ -32,9 +32,9 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
                  max_steps: int | None = None) -> Rollout:
     """One episode for each of the N stacked `actors`, with Gaussian action noise of std `noise_std` (N,).
 
-    Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination or
-    after `max_steps` (default `task.max_episode_steps`: truncation); the loop stops once every episode has
-    ended. `collect` records the transitions of every env (True), of none (False) or of the first `collect`.
+    Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination,
+    on a non-finite step or after `max_steps` (default `task.max_episode_steps`: truncation); the loop stops
+    once every episode has ended. `collect` records the transitions of every env (True), of none (False) or of the first `collect`.
     """
     num_envs = jax.tree.leaves(actors)[0].shape[0]
     num_record = num_envs if collect is True else int(collect)
@@ -76,8 +76,10 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
             step = Transition(obs, action, next_state.reward, next_state.obs, terminated, truncated)
             record = jax.tree.map(lambda buf, x: buf.at[t].set(x[:num_record]), record, step)
             valid = valid.at[t].set(running[:num_record])
-        # Ended episodes keep stepping in the batch, but nothing they do is counted or recorded.
-        ended = ended | terminated | truncated
+        # Ended episodes keep stepping in the batch, but nothing they do is counted or recorded. A step whose
+        # physics turned NaN or inf also ends its episode: it is counted (and flagged or dropped by the caller).
+        broken = ~(jnp.all(jnp.isfinite(next_state.obs), axis=-1) & jnp.isfinite(next_state.reward))
+        ended = ended | terminated | truncated | broken
         return t + 1, next_state, ended, returns, lengths, record, valid
 
     carry = (jnp.zeros((), jnp.int32), env_state, jnp.zeros(num_envs, bool), jnp.zeros(num_envs, jnp.float32),

@@ -15,14 +15,19 @@ T_95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2
         2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
 
 
+def x_column(metric: str) -> str:
+    """Test scores are placed at the env steps when the tested actors were selected; the rest at env_steps."""
+    return "champion_steps" if metric == "champion_score" or metric.startswith("learner_test") else "env_steps"
+
+
 def load_curves(run_dir: pathlib.Path, metric: str):
     """{label: [(env_steps, values) per seed]} of one run folder; sweep values join the algo in the label."""
     record = json.loads((run_dir / "config.json").read_text())
     swept = list(record.get("sweep", {}))
-    series = {}
+    series, x = {}, x_column(metric)
     with open(run_dir / "metrics.csv", newline="") as file:
         for row in csv.DictReader(file):
-            series.setdefault(int(row["member"]), []).append((float(row["env_steps"]), float(row[metric]), row))
+            series.setdefault(int(row["member"]), []).append((float(row[x]), float(row[metric]), row))
     curves = {}
     for points in series.values():
         label = " ".join([record["algo"], *(f"{n}={points[0][2][n]}" for n in swept)])

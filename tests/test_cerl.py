@@ -172,6 +172,9 @@ def test_nonfinite_transitions_are_flagged_or_dropped():
             assert not any(flags.values()) and int(m.dropped_transitions) > 0
             assert int(state.buffer.size) == int(m.generation_steps) - int(m.dropped_transitions)
             assert np.all(np.isfinite(state.buffer.data.reward))
+            # A NaN step ends its episode, so each of the b episodes drops at most its last step.
+            assert int(m.dropped_transitions) <= config.rollout_size
+            assert not np.isnan(state.best_score)  # a NaN test score never becomes the best
         else:
             assert flags["transitions"] and flags["returns"]
             assert int(state.buffer.size) == int(m.generation_steps)

@@ -101,6 +101,13 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     plan = experiment.prepare(parser.parse_args(["--algo", "td3", "--baseline_gamma", "0.98",
                                                  "--run_dir", str(tmp_path / "c")]))
     assert (plan.config.pop_size, plan.config.gammas, plan.config.rollout_size) == (0, (0.98,), 1)
+    # Non-finite MJX steps are left out by default on mjx, kept (and stop the run) elsewhere; a flag wins.
+    assert plan.config.drop_nonfinite_transitions
+    plan = experiment.prepare(parser.parse_args(["--drop_nonfinite_transitions", "false",
+                                                 "--run_dir", str(tmp_path / "d")]))
+    assert not plan.config.drop_nonfinite_transitions
+    plan = experiment.prepare(experiment.parser_for("point", 100).parse_args(["--run_dir", str(tmp_path / "e")]))
+    assert not plan.config.drop_nonfinite_transitions
     assert not any(tmp_path.iterdir())  # preparing creates nothing
 
 
@@ -206,6 +213,12 @@ def test_plot(full_run, tmp_path):
                                      (np.array([0.0, 10.0]), np.array([2.0, 4.0]))], num_points=3)
     np.testing.assert_allclose(mean, [1.0, 2.0, 3.0])
     np.testing.assert_allclose(half, [12.706, 12.706, 12.706], rtol=1e-6)
+    curves = plot.load_curves(full_run[0], "champion_score")
+    with open(full_run[0] / "metrics.csv") as file:
+        first = [row for row in csv.DictReader(file) if row["member"] == "0"]
+    x, y = next(iter(curves.values()))[0]
+    np.testing.assert_allclose(x, [float(r["champion_steps"]) for r in first])  # scores sit where selected
+    np.testing.assert_allclose(y, [float(r["champion_score"]) for r in first])
     out = tmp_path / "curves.png"
     plot.main([str(full_run[0]), "--out", str(out)])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
