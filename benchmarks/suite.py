@@ -2,6 +2,7 @@
 time, 1 seed against 5 vmapped seeds, the replay buffer's memory and a full Humanoid run; prints a table.
 
 Usage: python benchmarks/suite.py --baseline PATH/td3_update_baseline.py [--full_steps 1000000] [--out DIR]
+       [--parts update,buffer,scaling,full]
 """
 import argparse
 import json
@@ -12,6 +13,7 @@ import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+PARTS = ("update", "buffer", "scaling", "full")
 CHILD_ENV = dict(os.environ)  # the measurements get the accelerator; this process only counts bytes, on the CPU
 os.environ["JAX_PLATFORMS"] = "cpu"
 
@@ -56,7 +58,11 @@ def main():
     p.add_argument("--full_steps", type=int, default=1_000_000, help="budget of the full Humanoid run (0: skip)")
     p.add_argument("--out", default="benchmark-results", help="folder for logs, the run folder and results.json")
     p.add_argument("--timeout", type=int, default=900, help="seconds allowed to each measurement")
+    p.add_argument("--parts", default=",".join(PARTS), help="comma-separated subset of %(default)s")
     a = p.parse_args()
+    parts = set(a.parts.split(","))
+    if not parts <= set(PARTS):
+        p.error(f"--parts: unknown {', '.join(sorted(parts - set(PARTS)))}; valid: {', '.join(PARTS)}")
     out = pathlib.Path(a.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     log = out / "suite.log"
@@ -66,35 +72,37 @@ def main():
         rows.append((name, value))
         print(f"{name}: {value}", flush=True)
 
-    if a.baseline:
+    if a.baseline and "update" in parts:
         base, _ = run_json([a.baseline], log, a.timeout)
         results["baseline_update"] = base
         row("baseline TD3 portfolio update (4 learners, 244/17, 400-300, batch 256)",
             base.get("error") or f"{base['scan_steps_per_s']:,} scan steps/s, compile {base['compile_s']} s")
-    ours, _ = run_json([ROOT / "benchmarks" / "portfolio_update.py"], log, a.timeout)
-    results["update"] = ours
-    text = ours.get("error") or f"{ours['scan_steps_per_s']:,} scan steps/s, compile {ours['compile_s']} s"
-    if a.baseline and "error" not in ours and "error" not in results["baseline_update"]:
-        text += f": {ours['scan_steps_per_s'] / results['baseline_update']['scan_steps_per_s']:.2f}x the baseline"
-    row("portfolio.train, same sizes", text)
+    if "update" in parts:
+        ours, _ = run_json([ROOT / "benchmarks" / "portfolio_update.py"], log, a.timeout)
+        results["update"] = ours
+        text = ours.get("error") or f"{ours['scan_steps_per_s']:,} scan steps/s, compile {ours['compile_s']} s"
+        if a.baseline and "error" not in ours and "error" not in results["baseline_update"]:
+            text += f": {ours['scan_steps_per_s'] / results['baseline_update']['scan_steps_per_s']:.2f}x the baseline"
+        row("portfolio.train, same sizes", text)
 
-    allocated, needed = buffer_bytes("humanoid", 1_000_000)
-    results["buffer"] = dict(allocated=allocated, needed=needed)
-    row("replay buffer, 1e6 Humanoid transitions", f"{allocated:,} bytes for {needed:,} bytes of transitions "
-        f"({100 * (allocated / needed - 1):+.4f}%)")
+    if "buffer" in parts:
+        allocated, needed = buffer_bytes("humanoid", 1_000_000)
+        results["buffer"] = dict(allocated=allocated, needed=needed)
+        row("replay buffer, 1e6 Humanoid transitions", f"{allocated:,} bytes for {needed:,} bytes of transitions "
+            f"({100 * (allocated / needed - 1):+.4f}%)")
 
     scaling = {}
-    for seeds in (1, 5):
+    for seeds in (1, 5) if "scaling" in parts else ():
         res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--seeds", seeds, "--steps", a.scaling_steps],
                           log, a.timeout)
         scaling[seeds] = results[f"generation_{seeds}_seeds"] = res
         row(f"Humanoid CERL, {seeds} seed(s) vmapped, {a.scaling_steps:,} env steps each",
             res.get("error") or f"{res['wall_s']} s after a {res['compile_s']} s compile "
                                 f"({res['env_steps_per_s']:,} env steps/s per seed)")
-    if all("error" not in r for r in scaling.values()):
+    if scaling and all("error" not in r for r in scaling.values()):
         row("5 seeds / 1 seed wall-clock", f"{scaling[5]['wall_s'] / scaling[1]['wall_s']:.2f}x")
 
-    if a.full_steps:
+    if a.full_steps and "full" in parts:
         run_dir = out / f"humanoid-{a.full_steps}"
         res, wall = run_json([ROOT / "experiments" / "humanoid.py", "--seeds", "2018", "--total_steps", a.full_steps,
                               "--run_dir", run_dir], log, a.timeout)
