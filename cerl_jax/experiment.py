@@ -176,6 +176,9 @@ def parser_for(task_name: str, total_steps: int, description: str | None = None,
                      help=f"checkpoints kept (default: {CONTROL_DEFAULTS['keep_checkpoints']})")
     run.add_argument("--devices", type=_device_count, metavar="N|all",
                      help="devices the sweep members are spread over (default: 1; all: every visible device)")
+    run.add_argument("--stop_after", type=float, metavar="MINUTES",
+                     help="checkpoint and stop once this much wall-clock has passed (for jobs with a time "
+                          "limit); --resume continues (default: run to the budget)")
     presets = (SMALL, *presets)
     for preset in presets:
         run.add_argument(f"--{preset.name}", action="store_true", help=preset.help)
@@ -225,6 +228,7 @@ class Plan:
     devices: int
     run_dir: pathlib.Path
     resume: bool
+    stop_after_s: float | None = None  # wall-clock after which the run checkpoints and stops early
 
     def record(self) -> dict:
         """The contents of config.json."""
@@ -326,6 +330,9 @@ def prepare(args) -> Plan:
     for name, value in dict(total_steps=total_steps, **control).items():
         if value < 1:
             raise UsageError(f"--{name} must be >= 1, got {value}")
+    stop_after = getattr(args, "stop_after", None)
+    if stop_after is not None and not stop_after > 0:
+        raise UsageError(f"--stop_after must be a positive number of minutes, got {stop_after}")
     try:
         distribute.check_divisible(len(members), distribute.member_mesh(control["devices"]))
     except ValueError as error:
@@ -341,7 +348,8 @@ def prepare(args) -> Plan:
         if run_dir.exists() and any(run_dir.iterdir()):
             raise UsageError(f"run folder {run_dir} is not empty; continue it with --resume {run_dir}")
     plan = Plan(config, task, backend, algo, gamma, seeds, sweeps, members, total_steps, run_dir=run_dir,
-                resume=resume is not None, **control)
+                resume=resume is not None, stop_after_s=None if stop_after is None else 60.0 * stop_after,
+                **control)
     if saved:
         changed = _differences(plan, saved, saved_config)
         if changed:
@@ -598,7 +606,8 @@ def _summary(plan: Plan, states, progress: dict, timing: dict) -> dict:
                     final_champion_score=progress["last_champion"][i], best_score=float(best[i]))
                for i, m in enumerate(plan.members)]
     return _jsonable(dict(task=plan.task, algo=plan.algo, total_steps=plan.total_steps, members=members,
-                          best_member=int(np.argmax(best)), best_score=float(np.max(best)), **timing))
+                          finished=bool(steps.min() >= plan.total_steps), best_member=int(np.argmax(best)),
+                          best_score=float(np.max(best)), **timing))
 
 
 def _print_summary(summary: dict, swept: list):
@@ -656,6 +665,8 @@ def execute(plan: Plan) -> dict:
                 _save(manager, generation, states, progress)
                 write_champion(plan.run_dir / "best_champion.msgpack", states, members)
                 saved_generation = generation
+            if plan.stop_after_s is not None and time.perf_counter() - start >= plan.stop_after_s:
+                break
         loop_s = time.perf_counter() - loop_start
         if bar is not None:
             bar.close()
@@ -673,6 +684,9 @@ def execute(plan: Plan) -> dict:
         env_steps_per_s=taken / loop_s if taken and loop_s > 0 else 0.0))
     _write_json(plan.run_dir / "summary.json", summary)
     _print_summary(summary, log.swept)
+    if not summary["finished"]:
+        print(f"stopped after {summary['wall_clock_s'] / 60:.1f} min (--stop_after) at generation {generation}, "
+              f"before the budget of {plan.total_steps} env steps; continue with --resume {plan.run_dir}")
     return summary
 
 

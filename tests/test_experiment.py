@@ -119,6 +119,7 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     (["--sweep", "gammas=0.9:0.99"], "gammas"),
     (["--backend", "mjx"], "backend"),
     (["--total_steps", "0"], "total_steps"),
+    (["--stop_after", "0"], "stop_after"),
 ])
 def test_bad_values_are_usage_errors_before_compiling(argv, named, tmp_path, capsys, no_execute):
     with pytest.raises(SystemExit) as exit_info:
@@ -188,6 +189,20 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
     assert json.loads((run_dir / "config.json").read_text())["total_steps"] == BUDGET
     assert summary["best_score"] == json.loads((full_dir / "summary.json").read_text())["best_score"]
     assert ((run_dir / "best_champion.msgpack").read_bytes() == (full_dir / "best_champion.msgpack").read_bytes())
+
+
+def test_stop_after_checkpoints_early_and_resume_finishes_the_same_run(full_run, tmp_path, capsys):
+    full_dir, full_summary = full_run
+    run_dir = tmp_path / "run"
+    # A limit shorter than the compile: the run stops after its first generation, checkpointed.
+    summary = run_main(TINY + ["--run_dir", str(run_dir), "--stop_after", "1e-6"])
+    assert not summary["finished"] and full_summary["finished"]
+    assert all(m["generations"] == 1 for m in summary["members"])
+    assert "--resume" in capsys.readouterr().out
+    assert experiment._latest_checkpoint(run_dir) == 1
+    summary = run_main(["--resume", str(run_dir)])
+    assert summary["finished"]
+    assert (run_dir / "metrics.csv").read_text() == (full_dir / "metrics.csv").read_text()
 
 
 @pytest.mark.parametrize("argv, named", [(["--tau", "0.01"], "tau"), (["--seeds", "1"], "seeds"),
