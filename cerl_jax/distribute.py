@@ -1,13 +1,30 @@
-"""Sweeps spread over several devices with JAX's own sharding: each device runs its block of sweep members."""
+"""Sweeps spread over several devices with JAX's own sharding: each device runs its block of sweep members.
+
+Across hosts, every process calls `initialize` first; the mesh then spans all processes' devices.
+"""
 from __future__ import annotations
 
 import jax
+import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec
 
 from cerl_jax import sweep
 from cerl_jax.config import CERLConfig
 
 AXIS = "members"
+
+
+def initialize(coordinator: str, num_processes: int, process_id: int):
+    """Joins this process to a run over several hosts (`jax.distributed`); before anything touches a device."""
+    if num_processes < 1 or not 0 <= process_id < num_processes:
+        raise ValueError(f"process_id={process_id} must lie in [0, num_processes={num_processes})")
+    jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
+
+
+def is_primary() -> bool:
+    """The process that writes the run folder's files."""
+    return jax.process_index() == 0
 
 
 def member_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:
@@ -29,9 +46,30 @@ def check_divisible(num_members: int, mesh: jax.sharding.Mesh):
 
 
 def shard(states, mesh: jax.sharding.Mesh):
-    """Places stacked states with their leading member axis split over the mesh."""
+    """Places stacked states (the same on every process) with their leading member axis split over the mesh."""
     check_divisible(jax.tree.leaves(states)[0].shape[0], mesh)
-    return jax.device_put(states, NamedSharding(mesh, PartitionSpec(AXIS)))
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    if jax.process_count() == 1:
+        return jax.device_put(states, sharding)
+
+    def to_global(x):
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree.map(to_global, states)
+
+
+def gather(tree):
+    """Host copies of a tree of arrays, also of those spread over several processes."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def barrier(name: str):
+    """Waits until every process reaches this point (nothing to wait for in one process)."""
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices(name)
 
 
 def run_program(config: CERLConfig, task, num_generations: int, mesh: jax.sharding.Mesh):

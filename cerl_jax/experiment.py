@@ -102,9 +102,9 @@ def _flag_type(hint):
     return hint
 
 
-def _device_count(text: str) -> int:
-    """`all` (every visible device) or a positive integer."""
-    return len(jax.devices()) if text.strip().lower() == "all" else int(text)
+def _device_count(text: str):
+    """`all` (every visible device, counted once the run has joined its other hosts) or an integer."""
+    return "all" if text.strip().lower() == "all" else int(text)
 
 
 def _show(value) -> str:
@@ -176,6 +176,10 @@ def parser_for(task_name: str, total_steps: int, description: str | None = None,
                      help=f"checkpoints kept (default: {CONTROL_DEFAULTS['keep_checkpoints']})")
     run.add_argument("--devices", type=_device_count, metavar="N|all",
                      help="devices the sweep members are spread over (default: 1; all: every visible device)")
+    hosts = parser.add_argument_group("several hosts (jax.distributed): start the same command on each")
+    hosts.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0, which writes the run folder")
+    hosts.add_argument("--num_processes", type=int, help="processes in the run, one per host")
+    hosts.add_argument("--process_id", type=int, help="this process's index, 0 to num_processes - 1")
     run.add_argument("--stop_after", type=float, metavar="MINUTES",
                      help="checkpoint and stop once this much wall-clock has passed (for jobs with a time "
                           "limit); --resume continues (default: run to the budget)")
@@ -326,6 +330,8 @@ def prepare(args) -> Plan:
     except ValueError as error:
         raise UsageError(str(error)) from None
     control = {name: setting(name, default) for name, default in CONTROL_DEFAULTS.items()}
+    if control["devices"] == "all":
+        control["devices"] = len(jax.devices())
     total_steps = setting("total_steps", args.default_total_steps)
     for name, value in dict(total_steps=total_steps, **control).items():
         if value < 1:
@@ -409,12 +415,15 @@ def _truncate_rows(path: pathlib.Path, rows: int):
 class MetricsLog:
     """metrics.csv (one row per member per generation) and TensorBoard scalars (x axis: generation)."""
 
-    def __init__(self, run_dir: pathlib.Path, members: list, rows: int, generation: int):
+    def __init__(self, run_dir: pathlib.Path, members: list, rows: int, generation: int, write: bool = True):
         self.path = run_dir / "metrics.csv"
-        _truncate_rows(self.path, rows)
         self.rows = rows
         self.members = members
         self.swept = [name for name in members[0] if name != "seed"]
+        self.write = write  # False: only count rows (a process other than the one writing the run folder)
+        if not write:
+            return
+        _truncate_rows(self.path, rows)
         # TensorBoard tags keep only [A-Za-z0-9_.-/].
         self.labels = [(f"m{i}_seed{m['seed']}" + "".join(f"_{n}{_swept_cell(m[n])}" for n in self.swept))
                        .replace(":", "-") for i, m in enumerate(members)]
@@ -427,6 +436,9 @@ class MetricsLog:
 
     def append(self, metrics):
         """Writes host `metrics` shaped (generations, members, ...)."""
+        if not self.write:
+            self.rows += np.asarray(metrics.generation).size
+            return
         columns = metric_columns(metrics)
         if self.header is None:
             self.header = ["member", "seed", *self.swept, *(name for name, _ in columns)]
@@ -447,11 +459,15 @@ class MetricsLog:
 
     def sync(self):
         """Makes the written rows durable (before a checkpoint records their count)."""
+        if not self.write:
+            return
         self.file.flush()
         os.fsync(self.file.fileno())
         self.tensorboard.flush()
 
     def close(self):
+        if not self.write:
+            return
         self.sync()
         self.file.close()
         self.tensorboard.close()
@@ -459,11 +475,12 @@ class MetricsLog:
 
 def write_champion(path: pathlib.Path, states, members: list) -> dict:
     """best_champion.msgpack: actor parameters and score of the best member's best champion."""
-    scores = np.asarray(jax.device_get(states.best_score))
+    scores = np.asarray(distribute.gather(states.best_score))
     best = int(np.argmax(scores))
-    actor = jax.device_get(jax.tree.map(lambda x: x[best], states.best_actor))
+    actor = jax.tree.map(lambda x: x[best], distribute.gather(states.best_actor))
     record = dict(actor=actor, score=float(scores[best]), member=best, seed=members[best]["seed"])
-    _write_atomic(path, flax.serialization.to_bytes(record))
+    if distribute.is_primary():
+        _write_atomic(path, flax.serialization.to_bytes(record))
     return record
 
 
@@ -491,7 +508,7 @@ def _initial_states(config: CERLConfig, task, members: list):
 
 def _restore_target(config: CERLConfig, task, members: list):
     """Shapes, dtypes and placement of freshly initialised states: the structure a checkpoint restores into."""
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract = jax.eval_shape(_init_program(config, task, _members_key(members)))
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
 
@@ -594,14 +611,15 @@ def restore_latest(run_dir: pathlib.Path, target, members: list) -> tuple:
     if restored is None:
         listed = "; ".join(f"{_step_path(run_dir, s)}: {why}" for s, why in failed) or "none found"
         raise CheckpointError(f"--resume {run_dir}: no checkpoint can be restored ({listed})")
-    _set_aside(run_dir, [step for step, _ in failed])
+    if distribute.is_primary():
+        _set_aside(run_dir, [step for step, _ in failed])
+    distribute.barrier("checkpoints set aside")
     return restored
 
 
 def _summary(plan: Plan, states, progress: dict, timing: dict) -> dict:
-    best = np.asarray(jax.device_get(states.best_score))
-    steps = np.asarray(jax.device_get(states.env_steps))
-    generations = np.asarray(jax.device_get(states.generation))
+    best, steps, generations = map(np.asarray, distribute.gather((states.best_score, states.env_steps,
+                                                                  states.generation)))
     members = [dict(member=i, **m, generations=int(generations[i]), env_steps=int(steps[i]),
                     final_champion_score=progress["last_champion"][i], best_score=float(best[i]))
                for i, m in enumerate(plan.members)]
@@ -631,29 +649,35 @@ def execute(plan: Plan) -> dict:
         states, progress = restore_latest(plan.run_dir, _restore_target(config, task, members), members)
     else:
         states, progress = _initial_states(config, task, members), dict(rows=0, last_champion=[None] * len(members))
-    plan.run_dir.mkdir(parents=True, exist_ok=True)
-    _write_json(plan.run_dir / "config.json", plan.record())
+    primary = distribute.is_primary()  # with several processes, process 0 alone writes the files
+    distribute.barrier("run checked")  # every process has looked at the run folder before any writes to it
+    if primary:
+        plan.run_dir.mkdir(parents=True, exist_ok=True)
+        _write_json(plan.run_dir / "config.json", plan.record())
+    distribute.barrier("run folder made")
     manager = _checkpoint_manager(plan.run_dir, plan.keep_checkpoints, writable=True)
     states = _distinct_buffers(states)
     mesh = distribute.member_mesh(plan.devices) if plan.devices > 1 else None
     if mesh is not None:
         states = distribute.shard(states, mesh)
-    steps = np.asarray(jax.device_get(states.env_steps))
-    generation = saved_generation = int(np.max(jax.device_get(states.generation)))
-    log = MetricsLog(plan.run_dir, members, progress["rows"], generation)
+    steps, generations = map(np.asarray, distribute.gather((states.env_steps, states.generation)))
+    generation = saved_generation = int(np.max(generations))
+    log = MetricsLog(plan.run_dir, members, progress["rows"], generation, write=primary)
     program, bar, compile_s = None, None, 0.0
     loop_start, steps_start = time.perf_counter(), int(steps.sum())
     try:
         while steps.min() < plan.total_steps:
             if program is None:
                 program, compile_s = _compile(config, task, plan.generations_per_call, states, mesh)
-                print(f"compiled {plan.generations_per_call} generation(s) x {len(members)} member(s) "
-                      f"in {compile_s:.1f}s", flush=True)
+                if primary:
+                    print(f"compiled {plan.generations_per_call} generation(s) x {len(members)} member(s) "
+                          f"in {compile_s:.1f}s", flush=True)
                 bar = tqdm.tqdm(total=plan.total_steps, initial=int(min(steps.min(), plan.total_steps)),
-                                unit="step", unit_scale=True, dynamic_ncols=True, desc=f"{plan.task} {plan.algo}")
+                                unit="step", unit_scale=True, dynamic_ncols=True, desc=f"{plan.task} {plan.algo}",
+                                disable=not primary)
                 loop_start = time.perf_counter()
             states, metrics = program(states)
-            metrics = jax.device_get(metrics)
+            metrics = distribute.gather(metrics)
             log.append(metrics)
             check_finite(metrics, members, manager.latest_step())
             steps, generation = np.asarray(metrics.env_steps[-1]), int(np.max(metrics.generation[-1]))
@@ -678,10 +702,12 @@ def execute(plan: Plan) -> dict:
         log.close()
         manager.close()
     write_champion(plan.run_dir / "best_champion.msgpack", states, members)
-    taken = int(np.asarray(jax.device_get(states.env_steps)).sum()) - steps_start
+    taken = int(np.asarray(distribute.gather(states.env_steps)).sum()) - steps_start
     summary = _summary(plan, states, progress, dict(
         wall_clock_s=time.perf_counter() - start, compile_s=compile_s,
         env_steps_per_s=taken / loop_s if taken and loop_s > 0 else 0.0))
+    if not primary:
+        return summary
     _write_json(plan.run_dir / "summary.json", summary)
     _print_summary(summary, log.swept)
     if not summary["finished"]:
@@ -699,6 +725,14 @@ def main(task_name: str, total_steps: int, description: str | None = None, prese
     """Entry point of an experiment script: parses `argv`, reports bad flags as usage errors, runs."""
     parser = parser_for(task_name, total_steps, description, presets)
     args = parser.parse_args(argv)
+    given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
+    if any(given):
+        if not all(given):
+            parser.error("--coordinator, --num_processes and --process_id go together")
+        try:
+            distribute.initialize(args.coordinator, args.num_processes, args.process_id)
+        except ValueError as error:
+            parser.error(str(error))
     try:
         plan = prepare(args)
     except UsageError as error:

@@ -120,6 +120,8 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     (["--backend", "mjx"], "backend"),
     (["--total_steps", "0"], "total_steps"),
     (["--stop_after", "0"], "stop_after"),
+    (["--coordinator", "localhost:1234"], "--num_processes"),
+    (["--coordinator", "localhost:1234", "--num_processes", "2", "--process_id", "2"], "process_id"),
 ])
 def test_bad_values_are_usage_errors_before_compiling(argv, named, tmp_path, capsys, no_execute):
     with pytest.raises(SystemExit) as exit_info:
@@ -294,6 +296,35 @@ def test_devices_spread_the_sweep_and_give_the_single_device_results(full_run, t
         np.testing.assert_allclose([float(v) for v in a.values()], [float(v) for v in b.values()],
                                    rtol=1e-5, atol=1e-5)
     assert json.loads((spread / "config.json").read_text())["devices"] == 4
+
+
+def test_several_processes_give_the_single_device_results(full_run, tmp_path):
+    """Two processes (two hosts' worth) of 2 CPU devices each, joined by jax.distributed, run the 4 members."""
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("localhost", 0))
+        port = probe.getsockname()[1]
+    run_dir = tmp_path / "hosts"
+    flags = os.environ["XLA_FLAGS"].replace("device_count=4", "device_count=2")
+    env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    code = f"import sys; from cerl_jax.experiment import main; main('point', {BUDGET}, 'test', argv=sys.argv[1:])"
+    argv = TINY + ["--run_dir", str(run_dir), "--devices", "all", "--coordinator", f"localhost:{port}",
+                   "--num_processes", "2"]
+    processes = [subprocess.Popen([sys.executable, "-c", code, *argv, "--process_id", str(i)], cwd=ROOT, env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outputs = [p.communicate(timeout=600) for p in processes]
+    for process, (out, err) in zip(processes, outputs):
+        assert process.returncode == 0, err[-2000:]
+    assert "best member" in outputs[0][0] and "best member" not in outputs[1][0]  # process 0 alone reports
+    single, many = read_rows(full_run[0]), read_rows(run_dir)
+    assert len(single) == len(many)
+    for a, b in zip(single, many):
+        np.testing.assert_allclose([float(v) for v in a.values()], [float(v) for v in b.values()],
+                                   rtol=1e-5, atol=1e-5)
+    assert json.loads((run_dir / "config.json").read_text())["devices"] == 4
+    assert experiment._latest_checkpoint(run_dir) == json.loads((run_dir / "summary.json").read_text())[
+        "members"][0]["generations"]
 
 
 def test_devices_must_divide_the_sweep(tmp_path, capsys, no_execute):
