@@ -332,6 +332,9 @@ def prepare(args) -> Plan:
     control = {name: setting(name, default) for name, default in CONTROL_DEFAULTS.items()}
     if control["devices"] == "all":
         control["devices"] = len(jax.devices())
+    if jax.process_count() > 1 and control["devices"] != len(jax.devices()):
+        raise UsageError(f"--devices must be all ({len(jax.devices())} over {jax.process_count()} processes) when "
+                         f"several processes run, got {control['devices']}")
     total_steps = setting("total_steps", args.default_total_steps)
     for name, value in dict(total_steps=total_steps, **control).items():
         if value < 1:
