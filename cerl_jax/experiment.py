@@ -498,22 +498,28 @@ def _members_key(members: list) -> str:
     return json.dumps(_jsonable(members))
 
 
+def _placement(mesh):
+    """Where the stacked states live: split over the mesh's devices by member, or on this process's first."""
+    if mesh is None:
+        return jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(distribute.AXIS))
+
+
 @functools.lru_cache(maxsize=None)
-def _init_program(config: CERLConfig, task, members_key: str):
+def _init_program(config: CERLConfig, task, members_key: str, mesh=None):
     members = [{k: tuple(v) if k == "gammas" else v for k, v in m.items()} for m in json.loads(members_key)]
-    return jax.jit(lambda: sweep.init(config, task, members))
+    return jax.jit(lambda: sweep.init(config, task, members), out_shardings=_placement(mesh))
 
 
-def _initial_states(config: CERLConfig, task, members: list):
-    """The members' freshly initialised, stacked run states (one compiled program per config and sweep)."""
-    return _init_program(config, task, _members_key(members))()
+def _initial_states(config: CERLConfig, task, members: list, mesh=None):
+    """The members' freshly initialised, stacked run states, each member built on its own device."""
+    return _init_program(config, task, _members_key(members), mesh)()
 
 
-def _restore_target(config: CERLConfig, task, members: list):
+def _restore_target(config: CERLConfig, task, members: list, mesh=None):
     """Shapes, dtypes and placement of freshly initialised states: the structure a checkpoint restores into."""
-    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    abstract = jax.eval_shape(_init_program(config, task, _members_key(members)))
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
+    abstract = jax.eval_shape(_init_program(config, task, _members_key(members), mesh))
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=_placement(mesh)), abstract)
 
 
 def _distinct_buffers(tree):
@@ -521,7 +527,7 @@ def _distinct_buffers(tree):
     seen = set()
 
     def distinct(x):
-        pointer = x.unsafe_buffer_pointer()
+        pointer = x.addressable_shards[0].data.unsafe_buffer_pointer()
         if pointer in seen:
             return jnp.copy(x)
         seen.add(pointer)
@@ -562,8 +568,9 @@ def _restore(manager, step: int, target, members: list) -> tuple:
     """Checkpoint `step`'s states (structured as `target`) and progress record."""
     restored = manager.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(_without_empty(target)), progress=ocp.args.JsonRestore()))
-    states = jax.tree.map(lambda r, t: None if t is None else jnp.zeros(t.shape, t.dtype) if t.size == 0 else r,
-                          restored.state, target, is_leaf=lambda x: x is None)
+    states = jax.tree.map(
+        lambda r, t: None if t is None else jnp.zeros(t.shape, t.dtype, device=t.sharding) if t.size == 0 else r,
+        restored.state, target, is_leaf=lambda x: x is None)
     progress = dict(restored.progress)
     if not isinstance(progress.get("rows"), int) or len(progress.get("last_champion", ())) != len(members):
         raise ValueError(f"its progress record is malformed: {progress}")
@@ -648,10 +655,12 @@ def execute(plan: Plan) -> dict:
     start = time.perf_counter()
     config, members = plan.config, plan.members
     task = _task(plan.task, plan.backend, config.max_episode_steps)
+    mesh = distribute.member_mesh(plan.devices) if plan.devices > 1 else None
     if plan.resume:
-        states, progress = restore_latest(plan.run_dir, _restore_target(config, task, members), members)
+        states, progress = restore_latest(plan.run_dir, _restore_target(config, task, members, mesh), members)
     else:
-        states, progress = _initial_states(config, task, members), dict(rows=0, last_champion=[None] * len(members))
+        states = _initial_states(config, task, members, mesh)
+        progress = dict(rows=0, last_champion=[None] * len(members))
     primary = distribute.is_primary()  # with several processes, process 0 alone writes the files
     distribute.barrier("run checked")  # every process has looked at the run folder before any writes to it
     if primary:
@@ -660,9 +669,6 @@ def execute(plan: Plan) -> dict:
     distribute.barrier("run folder made")
     manager = _checkpoint_manager(plan.run_dir, plan.keep_checkpoints, writable=True)
     states = _distinct_buffers(states)
-    mesh = distribute.member_mesh(plan.devices) if plan.devices > 1 else None
-    if mesh is not None:
-        states = distribute.shard(states, mesh)
     steps, generations = map(np.asarray, distribute.gather((states.env_steps, states.generation)))
     generation = saved_generation = int(np.max(generations))
     log = MetricsLog(plan.run_dir, members, progress["rows"], generation, write=primary)

@@ -193,18 +193,23 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
     assert ((run_dir / "best_champion.msgpack").read_bytes() == (full_dir / "best_champion.msgpack").read_bytes())
 
 
-def test_stop_after_checkpoints_early_and_resume_finishes_the_same_run(full_run, tmp_path, capsys):
+def test_stop_after_checkpoints_early_and_a_spread_run_resumes_to_the_same_results(full_run, tmp_path, capsys):
     full_dir, full_summary = full_run
     run_dir = tmp_path / "run"
-    # A limit shorter than the compile: the run stops after its first generation, checkpointed.
-    summary = run_main(TINY + ["--run_dir", str(run_dir), "--stop_after", "1e-6"])
+    # A limit shorter than the compile: the run stops after its first generation, checkpointed. The members
+    # are spread over the 4 devices, so the resume restores each member's state onto its own device.
+    summary = run_main(TINY + ["--run_dir", str(run_dir), "--stop_after", "1e-6", "--devices", "all"])
     assert not summary["finished"] and full_summary["finished"]
     assert all(m["generations"] == 1 for m in summary["members"])
     assert "--resume" in capsys.readouterr().out
     assert experiment._latest_checkpoint(run_dir) == 1
     summary = run_main(["--resume", str(run_dir)])
     assert summary["finished"]
-    assert (run_dir / "metrics.csv").read_text() == (full_dir / "metrics.csv").read_text()
+    single, resumed = read_rows(full_dir), read_rows(run_dir)
+    assert len(single) == len(resumed)
+    for a, b in zip(single, resumed):
+        np.testing.assert_allclose([float(v) for v in a.values()], [float(v) for v in b.values()],
+                                   rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("argv, named", [(["--tau", "0.01"], "tau"), (["--seeds", "1"], "seeds"),
