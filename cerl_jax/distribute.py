@@ -5,7 +5,6 @@ Across hosts, every process calls `initialize` first; the mesh then spans all pr
 from __future__ import annotations
 
 import jax
-import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec
 
@@ -45,18 +44,16 @@ def check_divisible(num_members: int, mesh: jax.sharding.Mesh):
                          f"use a number of seeds x values divisible by {devices}")
 
 
+def member_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
+    """Stacked states' placement: the leading member axis split over the mesh's devices."""
+    return NamedSharding(mesh, PartitionSpec(AXIS))
+
+
 def shard(states, mesh: jax.sharding.Mesh):
-    """Places stacked states (the same on every process) with their leading member axis split over the mesh."""
+    """Moves stacked states of this process onto the mesh, split by member. Across processes, build them in
+    place instead: jit their initialisation with `out_shardings=member_sharding(mesh)`."""
     check_divisible(jax.tree.leaves(states)[0].shape[0], mesh)
-    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
-    if jax.process_count() == 1:
-        return jax.device_put(states, sharding)
-
-    def to_global(x):
-        host = np.asarray(x)
-        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
-
-    return jax.tree.map(to_global, states)
+    return jax.device_put(states, member_sharding(mesh))
 
 
 def gather(tree):

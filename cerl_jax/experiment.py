@@ -317,15 +317,15 @@ def prepare(args) -> Plan:
     backend = setting("backend", None) or valid_backends[0]
     if backend not in valid_backends:
         raise UsageError(f"backend {backend!r} is not valid for task {task!r}; valid: {', '.join(valid_backends)}")
-    if not resume:  # MJX produces the odd NaN step (Humanoid: within 150k steps): leave those steps out
-        saved_config = CERLConfig(drop_nonfinite_transitions=backend == "mjx")
+    # A new run starts from the paper's values, leaving out MJX's odd NaN step (Humanoid: within 150k steps).
+    base_config = saved_config if resume else CERLConfig(drop_nonfinite_transitions=backend == "mjx")
     algo = setting("algo", "cerl")
     gamma = setting("baseline_gamma", None)
     seeds = tuple(int(s) for s in setting("seeds", DEFAULT_SEEDS))
     sweeps = parse_sweep(args.sweep) if args.sweep else {
         name: [tuple(v) if name == "gammas" else v for v in values] for name, values in setting("sweep", {}).items()}
     try:
-        config = baselines.configure(algo, config_from_args(args, saved_config), gamma)
+        config = baselines.configure(algo, config_from_args(args, base_config), gamma)
         members = sweep.grid(config, seeds, sweeps)
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -502,7 +502,7 @@ def _placement(mesh):
     """Where the stacked states live: split over the mesh's devices by member, or on this process's first."""
     if mesh is None:
         return jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(distribute.AXIS))
+    return distribute.member_sharding(mesh)
 
 
 @functools.lru_cache(maxsize=None)

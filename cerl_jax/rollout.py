@@ -34,7 +34,8 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
 
     Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination,
     on a non-finite step or after `max_steps` (default `task.max_episode_steps`: truncation); the loop stops
-    once every episode has ended. `collect` records the transitions of every env (True), of none (False) or of the first `collect`.
+    once every episode has ended. `collect` records the transitions of every env (True), of none (False) or
+    of the first `collect`.
     """
     num_envs = jax.tree.leaves(actors)[0].shape[0]
     num_record = num_envs if collect is True else int(collect)

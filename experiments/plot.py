@@ -20,18 +20,24 @@ def x_column(metric: str) -> str:
     return "champion_steps" if metric == "champion_score" or metric.startswith("learner_test") else "env_steps"
 
 
+def rows_by_member(run_dir: pathlib.Path) -> dict:
+    """{member: its metrics.csv rows in generation order} of one run folder."""
+    members = {}
+    with open(run_dir / "metrics.csv", newline="") as file:
+        for row in csv.DictReader(file):
+            members.setdefault(int(row["member"]), []).append(row)
+    return members
+
+
 def load_curves(run_dir: pathlib.Path, metric: str):
     """{label: [(env_steps, values) per seed]} of one run folder; sweep values join the algo in the label."""
     record = json.loads((run_dir / "config.json").read_text())
     swept = list(record.get("sweep", {}))
-    series, x = {}, x_column(metric)
-    with open(run_dir / "metrics.csv", newline="") as file:
-        for row in csv.DictReader(file):
-            series.setdefault(int(row["member"]), []).append((float(row[x]), float(row[metric]), row))
-    curves = {}
-    for points in series.values():
-        label = " ".join([record["algo"], *(f"{n}={points[0][2][n]}" for n in swept)])
-        curves.setdefault(label, []).append((np.array([p[0] for p in points]), np.array([p[1] for p in points])))
+    x, curves = x_column(metric), {}
+    for rows in rows_by_member(run_dir).values():
+        label = " ".join([record["algo"], *(f"{n}={rows[0][n]}" for n in swept)])
+        curves.setdefault(label, []).append((np.array([float(r[x]) for r in rows]),
+                                             np.array([float(r[metric]) for r in rows])))
     return curves
 
 
@@ -73,11 +79,8 @@ def allocation_rates(run_dir: pathlib.Path):
     """(gammas, per-seed cumulative allocation rates): each learner's share of all rollouts at the run's end."""
     record = json.loads((run_dir / "config.json").read_text())
     gammas = record["config"]["gammas"]
-    last = {}
-    with open(run_dir / "metrics.csv", newline="") as file:
-        for row in csv.DictReader(file):
-            last[int(row["member"])] = row
-    counts = np.array([[float(row[f"learner_count_{i}"]) for i in range(len(gammas))] for row in last.values()])
+    last = [rows[-1] for rows in rows_by_member(run_dir).values()]
+    counts = np.array([[float(row[f"learner_count_{i}"]) for i in range(len(gammas))] for row in last])
     return gammas, counts / np.maximum(counts.sum(axis=1, keepdims=True), 1)
 
 

@@ -34,6 +34,15 @@ def read_rows(run_dir):
         return list(csv.DictReader(file))
 
 
+def assert_same_rows(run_dir, reference):
+    """Same columns and rows as the reference run's metrics.csv, up to float32 rounding across devices."""
+    rows, expected = read_rows(run_dir), read_rows(reference)
+    assert len(rows) == len(expected) and list(rows[0]) == list(expected[0])
+    for a, b in zip(expected, rows):
+        np.testing.assert_allclose([float(v) for v in a.values()], [float(v) for v in b.values()],
+                                   rtol=1e-5, atol=1e-5)
+
+
 def scalar_events(tb_dir):
     """(tag, step) of every scalar in the TFRecord event files of `tb_dir`."""
     from tensorboardX.proto import event_pb2
@@ -205,11 +214,7 @@ def test_stop_after_checkpoints_early_and_a_spread_run_resumes_to_the_same_resul
     assert experiment._latest_checkpoint(run_dir) == 1
     summary = run_main(["--resume", str(run_dir)])
     assert summary["finished"]
-    single, resumed = read_rows(full_dir), read_rows(run_dir)
-    assert len(single) == len(resumed)
-    for a, b in zip(single, resumed):
-        np.testing.assert_allclose([float(v) for v in a.values()], [float(v) for v in b.values()],
-                                   rtol=1e-5, atol=1e-5)
+    assert_same_rows(run_dir, full_dir)
 
 
 @pytest.mark.parametrize("argv, named", [(["--tau", "0.01"], "tau"), (["--seeds", "1"], "seeds"),
@@ -295,11 +300,7 @@ def test_devices_spread_the_sweep_and_give_the_single_device_results(full_run, t
     run_dir, _ = full_run
     spread = tmp_path / "spread"
     run_main(TINY + ["--run_dir", str(spread), "--devices", "all"])
-    single, many = read_rows(run_dir), read_rows(spread)
-    assert len(single) == len(many) and [r.keys() for r in single][0] == [r.keys() for r in many][0]
-    for a, b in zip(single, many):
-        np.testing.assert_allclose([float(v) for v in a.values()], [float(v) for v in b.values()],
-                                   rtol=1e-5, atol=1e-5)
+    assert_same_rows(spread, run_dir)
     assert json.loads((spread / "config.json").read_text())["devices"] == 4
 
 
@@ -322,11 +323,7 @@ def test_several_processes_give_the_single_device_results(full_run, tmp_path):
     for process, (out, err) in zip(processes, outputs):
         assert process.returncode == 0, err[-2000:]
     assert "best member" in outputs[0][0] and "best member" not in outputs[1][0]  # process 0 alone reports
-    single, many = read_rows(full_run[0]), read_rows(run_dir)
-    assert len(single) == len(many)
-    for a, b in zip(single, many):
-        np.testing.assert_allclose([float(v) for v in a.values()], [float(v) for v in b.values()],
-                                   rtol=1e-5, atol=1e-5)
+    assert_same_rows(run_dir, full_run[0])
     assert json.loads((run_dir / "config.json").read_text())["devices"] == 4
     assert experiment._latest_checkpoint(run_dir) == json.loads((run_dir / "summary.json").read_text())[
         "members"][0]["generations"]
