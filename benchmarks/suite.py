@@ -105,7 +105,7 @@ def main():
     if a.full_steps and "full" in parts:
         run_dir = out / f"humanoid-{a.full_steps}"
         res, wall = run_json([ROOT / "experiments" / "humanoid.py", "--seeds", "2018", "--total_steps", a.full_steps,
-                              "--run_dir", run_dir], log, a.timeout)
+                              "--run_dir", run_dir, "--compilation_cache", "off"], log, a.timeout)
         summary_path = run_dir / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else dict(error=res.get("error"))
         results["full_run"] = dict(summary, process_wall_s=wall)

@@ -21,6 +21,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import tensorboardX
 import tqdm
+from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
 import envs
 from cerl_jax import baselines, cerl, distribute, sweep
@@ -30,6 +31,7 @@ DEFAULT_SEEDS = (2018, 2019, 2020, 2021, 2022)
 # Settings that define a run: a resumed run must keep them.
 IDENTITY = ("task", "backend", "algo", "baseline_gamma", "seeds", "sweep")
 # Settings that only steer a run: a resumed run may change them (unset, they keep the saved values).
+DEFAULT_COMPILATION_CACHE = "~/.cache/cerl_jax/xla"
 CONTROL_DEFAULTS = dict(generations_per_call=1, checkpoint_every=20, keep_checkpoints=3, devices=1)
 
 
@@ -180,6 +182,10 @@ def parser_for(task_name: str, total_steps: int, description: str | None = None,
     hosts.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0, which writes the run folder")
     hosts.add_argument("--num_processes", type=int, help="processes in the run, one per host")
     hosts.add_argument("--process_id", type=int, help="this process's index, 0 to num_processes - 1")
+    run.add_argument("--compilation_cache", metavar="DIR|off",
+                     help="folder that keeps compiled programs across runs, so a resumed or repeated run loads "
+                          "them instead of compiling (default: $CERL_JAX_COMPILATION_CACHE or "
+                          f"{DEFAULT_COMPILATION_CACHE})")
     run.add_argument("--stop_after", type=float, metavar="MINUTES",
                      help="checkpoint and stop once this much wall-clock has passed (for jobs with a time "
                           "limit); --resume continues (default: run to the budget)")
@@ -646,7 +652,8 @@ def _print_summary(summary: dict, swept: list):
         print(f"{m['member']:>6} {m['seed']:>6} " + "".join(f"{_swept_cell(m[n]):>14} " for n in swept)
               + f"{m['env_steps']:>10} {final if final is None else f'{final:.2f}':>15} {m['best_score']:>12.2f}")
     print(f"best member {summary['best_member']}: {summary['best_score']:.2f}; wall-clock "
-          f"{summary['wall_clock_s']:.1f}s (compile {summary['compile_s']:.1f}s), "
+          f"{summary['wall_clock_s']:.1f}s (compile {summary['compile_s']:.1f}s, checkpoints "
+          f"{summary['checkpoint_s']:.1f}s), "
           f"{summary['env_steps_per_s']:.0f} env steps/s over all members")
 
 
@@ -672,7 +679,7 @@ def execute(plan: Plan) -> dict:
     steps, generations = map(np.asarray, distribute.gather((states.env_steps, states.generation)))
     generation = saved_generation = int(np.max(generations))
     log = MetricsLog(plan.run_dir, members, progress["rows"], generation, write=primary)
-    program, bar, compile_s = None, None, 0.0
+    program, bar, compile_s, checkpoint_s = None, None, 0.0, 0.0
     loop_start, steps_start = time.perf_counter(), int(steps.sum())
     try:
         while steps.min() < plan.total_steps:
@@ -694,26 +701,30 @@ def execute(plan: Plan) -> dict:
             bar.update(int(min(steps.min(), plan.total_steps)) - bar.n)
             bar.set_postfix(generation=generation, champion=f"{max(progress['last_champion']):.1f}")
             if generation // plan.checkpoint_every > saved_generation // plan.checkpoint_every:
+                saving = time.perf_counter()
                 log.sync()
                 _save(manager, generation, states, progress)
                 write_champion(plan.run_dir / "best_champion.msgpack", states, members)
                 saved_generation = generation
+                checkpoint_s += time.perf_counter() - saving
             if plan.stop_after_s is not None and time.perf_counter() - start >= plan.stop_after_s:
                 break
         loop_s = time.perf_counter() - loop_start
         if bar is not None:
             bar.close()
+        saving = time.perf_counter()
         log.sync()
         if manager.latest_step() != generation:
             _save(manager, generation, states, progress)
         manager.wait_until_finished()
+        checkpoint_s += time.perf_counter() - saving
     finally:
         log.close()
         manager.close()
     write_champion(plan.run_dir / "best_champion.msgpack", states, members)
     taken = int(np.asarray(distribute.gather(states.env_steps)).sum()) - steps_start
     summary = _summary(plan, states, progress, dict(
-        wall_clock_s=time.perf_counter() - start, compile_s=compile_s,
+        wall_clock_s=time.perf_counter() - start, compile_s=compile_s, checkpoint_s=checkpoint_s,
         env_steps_per_s=taken / loop_s if taken and loop_s > 0 else 0.0))
     if not primary:
         return summary
@@ -723,6 +734,16 @@ def execute(plan: Plan) -> dict:
         print(f"stopped after {summary['wall_clock_s'] / 60:.1f} min (--stop_after) at generation {generation}, "
               f"before the budget of {plan.total_steps} env steps; continue with --resume {plan.run_dir}")
     return summary
+
+
+def use_compilation_cache(folder: str | None):
+    """Keeps compiled programs in `folder` (None: $CERL_JAX_COMPILATION_CACHE or the default; "off": none)."""
+    folder = folder or os.environ.get("CERL_JAX_COMPILATION_CACHE") or DEFAULT_COMPILATION_CACHE
+    path = None if folder == "off" else str(pathlib.Path(folder).expanduser())
+    if jax.config.jax_compilation_cache_dir != path:
+        jax_cache.set_cache_dir(path)
+        jax_cache.reset_cache()  # takes effect even after earlier compilations in this process
+    return path
 
 
 def run(args) -> dict:
@@ -746,6 +767,7 @@ def main(task_name: str, total_steps: int, description: str | None = None, prese
         plan = prepare(args)
     except UsageError as error:
         parser.error(str(error))
+    use_compilation_cache(args.compilation_cache)
     try:
         return execute(plan)
     except (NonFiniteError, CheckpointError) as error:

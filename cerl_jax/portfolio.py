@@ -73,11 +73,19 @@ def bootstrap_mask(batch: replay.Transition, config: CERLConfig):
     return 1.0 - end.astype(jnp.float32)
 
 
-def td3_target(state: LearnerState, batch: replay.Transition, key, networks: Networks, config: CERLConfig):
-    """Clipped double-Q target with target-policy smoothing: r + gamma * mask * min_j Q'_j(s', pi'(s') + eps)."""
-    eps = jnp.clip(config.target_noise * jax.random.normal(key, batch.action.shape),
+def smoothed_target_action(target_actor, next_obs, key, networks: Networks, config: CERLConfig):
+    """Target-policy smoothing: pi'(s') plus clipped Gaussian noise, clipped to the action bounds."""
+    shape = next_obs.shape[:-1] + networks.low.shape
+    eps = jnp.clip(config.target_noise * jax.random.normal(key, shape),
                    -config.target_noise_clip, config.target_noise_clip) * networks.half_range
-    next_action = jnp.clip(networks.act(state.target_actor, batch.next_obs) + eps, networks.low, networks.high)
+    return jnp.clip(networks.act(target_actor, next_obs) + eps, networks.low, networks.high)
+
+
+def td3_target(state: LearnerState, batch: replay.Transition, key, networks: Networks, config: CERLConfig,
+               next_action=None):
+    """Clipped double-Q target with target-policy smoothing: r + gamma * mask * min_j Q'_j(s', pi'(s') + eps)."""
+    if next_action is None:
+        next_action = smoothed_target_action(state.target_actor, batch.next_obs, key, networks, config)
     next_q = jnp.min(networks.q_values(state.target_critic, batch.next_obs, next_action), axis=0)
     return batch.reward + state.gamma * bootstrap_mask(batch, config) * next_q
 
@@ -98,9 +106,9 @@ def soft_update(target, online, tau):
     return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
-def critic_step(state: LearnerState, batch, key, networks: Networks, config: CERLConfig):
+def critic_step(state: LearnerState, batch, key, networks: Networks, config: CERLConfig, next_action=None):
     """One Bellman update of the twin critic and a soft update of its target."""
-    target = jax.lax.stop_gradient(td3_target(state, batch, key, networks, config))
+    target = jax.lax.stop_gradient(td3_target(state, batch, key, networks, config, next_action))
     loss, grads = jax.value_and_grad(critic_loss)(state.critic, batch, target, networks)
     _, critic_tx = optimisers(config)
     updates, critic_opt = critic_tx.update(grads, state.critic_opt, state.critic)
@@ -133,9 +141,12 @@ def td3_update(state: LearnerState, batch, key, networks: Networks, config: CERL
 def td3_cycle(state: LearnerState, batches, key, networks: Networks, config: CERLConfig):
     """policy_delay critic steps on successive batches, then one actor step on the last: td3_update unrolled."""
     keys = jax.random.split(key, config.policy_delay)
+    # The actor's target changes only in the actor step: every critic step's next action comes from one batch.
+    next_actions = jax.vmap(lambda obs, k: smoothed_target_action(state.target_actor, obs, k, networks, config))(
+        batches.next_obs, keys)
     for i in range(config.policy_delay):
         batch = jax.tree.map(lambda x: x[i], batches)
-        state, c_loss, q_mean = critic_step(state, batch, keys[i], networks, config)
+        state, c_loss, q_mean = critic_step(state, batch, keys[i], networks, config, next_actions[i])
     state, a_loss = actor_step(state, batch, networks, config)
     return state, UpdateInfo(c_loss, a_loss, q_mean)
 

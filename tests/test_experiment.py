@@ -185,17 +185,23 @@ def test_sweep_members_and_columns(full_run):
     assert strip(rows[0]) == strip(rows[1]) and strip(rows[0]) != strip(rows[2])
 
 
-def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path):
+def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch):
     full_dir, _ = full_run
-    run_dir = tmp_path / "run"
-    run_main(TINY + ["--run_dir", str(run_dir)], total_steps=500)
+    run_dir, cache = tmp_path / "run", tmp_path / "compiled"
+    monkeypatch.setattr(experiment, "_PROGRAMS", {})  # compile here, not reuse the fixture's program
+    run_main(TINY + ["--run_dir", str(run_dir), "--compilation_cache", str(cache)], total_steps=500)
+    assert any(cache.iterdir())  # the resumed run loads the compiled generation instead of compiling it
     # Crash after the latest checkpoint: its folder is lost and metrics.csv ends in a torn row.
     kept = sorted((p for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
     assert len(kept) == 2
     shutil.rmtree(kept[-1])
     with open(run_dir / "metrics.csv", "a") as file:
         file.write("0,1,0.0,99,12")
-    summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET)])
+    experiment._PROGRAMS.clear()  # as a new process: the generation comes from the compilation cache
+    try:
+        summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET), "--compilation_cache", str(cache)])
+    finally:
+        experiment.use_compilation_cache("off")
     assert (run_dir / "metrics.csv").read_text() == (full_dir / "metrics.csv").read_text()
     assert json.loads((run_dir / "config.json").read_text())["total_steps"] == BUDGET
     assert summary["best_score"] == json.loads((full_dir / "summary.json").read_text())["best_score"]
