@@ -2,7 +2,7 @@
 time, 1 seed against 5 vmapped seeds, the replay buffer's memory and a full Humanoid run; prints a table.
 
 Usage: python benchmarks/suite.py --baseline PATH/td3_update_baseline.py [--full_steps 1000000] [--out DIR]
-       [--parts update,buffer,scaling,full]
+       [--parts update,kernels,buffer,scaling,full]
 """
 import argparse
 import json
@@ -13,7 +13,7 @@ import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PARTS = ("update", "buffer", "scaling", "full")
+PARTS = ("update", "kernels", "buffer", "scaling", "full")
 CHILD_ENV = dict(os.environ)  # the measurements get the accelerator; this process only counts bytes, on the CPU
 os.environ["JAX_PLATFORMS"] = "cpu"
 
@@ -84,6 +84,13 @@ def main():
         if a.baseline and "error" not in ours and "error" not in results["baseline_update"]:
             text += f": {ours['scan_steps_per_s'] / results['baseline_update']['scan_steps_per_s']:.2f}x the baseline"
         row("portfolio.train, same sizes", text)
+
+    if "kernels" in parts:
+        res, _ = run_json([ROOT / "benchmarks" / "kernels.py", "--out", out / "kernels"], log, a.timeout)
+        results["kernels"] = res
+        row("portfolio.train under the profiler, per update step (4 learners)",
+            res.get("error") or f"{res['kernels_per_step']} kernels, {res['busy_us_per_step']} us of GPU time "
+                                f"(gemms, reductions and fusions in {out / 'kernels' / 'kernels.json'})")
 
     if "buffer" in parts:
         allocated, needed = buffer_bytes("humanoid", 1_000_000)

@@ -97,9 +97,10 @@ def critic_loss(critic, batch: replay.Transition, target, networks: Networks):
 
 
 def actor_loss(actor, critic, batch: replay.Transition, networks: Networks):
-    """Deterministic policy gradient objective: -Q_1(s, pi(s))."""
-    q = networks.q_values(critic, batch.obs, networks.act(actor, batch.obs))
-    return -jnp.mean(q[0])
+    """Deterministic policy gradient objective: -Q_1(s, pi(s)), with critic 1 alone (its twin is not evaluated)."""
+    first = jax.tree.map(lambda x: x[0], critic)
+    x = jnp.concatenate([batch.obs, networks.act(actor, batch.obs)], axis=-1)
+    return -jnp.mean(networks.critic.apply(first, x)[..., 0])
 
 
 def soft_update(target, online, tau):

@@ -1,0 +1,31 @@
+"""The kernel profile's arithmetic: device events picked from a perfetto trace and summed per update step."""
+import gzip
+import json
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+import kernels  # noqa: E402
+
+
+def test_kernel_summary_counts_only_gpu_stream_events(tmp_path):
+    meta = [dict(ph="M", name="process_name", pid=1, args=dict(name="/host:CPU")),
+            dict(ph="M", name="process_name", pid=2, args=dict(name="/device:GPU:0")),
+            dict(ph="M", name="thread_name", pid=2, tid=7, args=dict(name="Stream #14(Compute)")),
+            dict(ph="M", name="thread_name", pid=2, tid=8, args=dict(name="XLA Ops"))]
+    gpu = [dict(ph="X", pid=2, tid=7, name=n, ts=t, dur=d) for n, t, d in
+           [("gemm_fusion_dot_1", 0, 10), ("input_reduce_fusion", 12, 3), ("gemm_fusion_dot_1", 20, 14),
+            ("loop_add_fusion", 40, 5)]]
+    noise = [dict(ph="X", pid=1, tid=1, name="host work", ts=0, dur=999),
+             dict(ph="X", pid=2, tid=8, name="fusion.3", ts=0, dur=999)]
+    path = tmp_path / "perfetto_trace.json.gz"
+    with gzip.open(path, "wt") as file:
+        json.dump(dict(traceEvents=meta + gpu + noise), file)
+    events, streams = kernels.device_events(path)
+    assert len(events) == 4 and streams == ["Stream #14(Compute)", "XLA Ops"]
+    summary = kernels.summarise(events, steps=2, top=1)
+    assert summary["kernels_per_step"] == 2.0 and summary["busy_us_per_step"] == 16.0
+    assert summary["elapsed_us_per_step"] == 22.5
+    assert summary["kinds"]["gemm"] == dict(kernels=1.0, busy_us=12.0)
+    assert summary["kinds"]["reduce"] == dict(kernels=0.5, busy_us=1.5)
+    assert list(summary["top"]) == ["gemm_fusion_dot_1"]
