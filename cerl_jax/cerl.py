@@ -188,15 +188,19 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
 
     # Evaluate the population (no noise) and run the b learner rollouts (noise sigma) together in one batch;
     # with concurrent_test the last champion and the learners' test episodes step in the same batch.
+    # Test episodes run every test_every generations; in the others their envs take no step.
     actors = _concat(pop, _take(learners.actor, state.allocation) if b else None)
     noise = jnp.concatenate([jnp.zeros(k), jnp.full(b, state.hparams.exploration_noise)])
+    testing = state.generation % config.test_every == 0
+    active = jnp.ones(k + b, bool)
     if config.concurrent_test:
         tested = _tested_actors(state.champion, learners, config)
         n_tested = jax.tree.leaves(tested)[0].shape[0]
         actors = _concat(actors, rollout.repeat_actors(tested, n_test))
         noise = jnp.concatenate([noise, jnp.zeros(n_tested * n_test)])
+        active = jnp.concatenate([active, jnp.full(n_tested * n_test, testing)])
     episodes = rollout.run_episodes(task, networks, actors, k_roll, noise, collect=(k + b) if q else False,
-                                    max_steps=episode_limit(config, task))
+                                    max_steps=episode_limit(config, task), active=active)
     fitness = episodes.returns[:k]
     generation_steps = jnp.sum(episodes.lengths[:k + b])
     if config.concurrent_test:
@@ -229,8 +233,9 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
     if not config.concurrent_test:
         # Test this generation's champion and the updated learner actors without noise.
         scores, _ = champion.test(task, networks, _tested_actors(champion_actor, learners, config), k_test, n_test,
-                                  episode_limit(config, task))
+                                  episode_limit(config, task), testing)
         tested_at = env_steps
+    scores = jnp.where(testing, scores, jnp.nan)  # an untested generation logs NaN test scores
     champion_score, learner_test = _split_test_scores(scores, config)
     if k:
         tested_champion = state.champion if config.concurrent_test else champion_actor

@@ -13,6 +13,6 @@ def select(population, fitness):
     return jax.tree.map(lambda x: x[best], population)
 
 
-def test(task, networks, actors, key, episodes: int, max_steps: int | None = None):
+def test(task, networks, actors, key, episodes: int, max_steps: int | None = None, active=True):
     """Mean return over `episodes` noise-free episodes of each stacked actor, and the env steps spent."""
-    return rollout.evaluate(task, networks, actors, key, episodes, max_steps)
+    return rollout.evaluate(task, networks, actors, key, episodes, max_steps, active)

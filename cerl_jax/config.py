@@ -61,6 +61,7 @@ class CERLConfig:
 
     # Evaluation.
     test_episodes: int = 10  # champion (and learner) test episodes, without noise
+    test_every: int = 1  # generations between those tests (the original code: 5); untested ones log NaN scores
     # True: the previous generation's champion and the learners are tested in the same batch as this
     # generation's rollouts (as the original's parallel test workers); False: a separate test after learning.
     concurrent_test: bool = True
@@ -159,4 +160,5 @@ class CERLConfig:
         number("ucb_c", 0.0, allowed="must be >= 0")
         number("value_alpha", 0.0, 1.0, "must lie in [0, 1]")
         integer("test_episodes", 1, "must be an integer >= 1")
+        integer("test_every", 1, "must be an integer >= 1 (generations between tests)")
         integer("max_episode_steps", 1, "must be an integer >= 1")

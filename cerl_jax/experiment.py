@@ -545,6 +545,14 @@ def _distinct_buffers(tree):
 _PROGRAMS = {}
 
 
+def _last_tested(scores, previous: list) -> list:
+    """Each member's latest champion score in `scores` (generations, members); untested ones (NaN) keep `previous`."""
+    latest = list(previous)
+    for row in np.asarray(scores):
+        latest = [float(s) if np.isfinite(s) else last for s, last in zip(row, latest)]
+    return latest
+
+
 def _compile(config: CERLConfig, task, generations: int, states, mesh=None):
     """The compiled, state-donating call of `generations` generations of every member, and its compile time;
     with a mesh, each device advances its own block of members."""
@@ -697,9 +705,10 @@ def execute(plan: Plan) -> dict:
             log.append(metrics)
             check_finite(metrics, members, manager.latest_step())
             steps, generation = np.asarray(metrics.env_steps[-1]), int(np.max(metrics.generation[-1]))
-            progress = dict(rows=log.rows, last_champion=[float(s) for s in metrics.champion_score[-1]])
+            progress = dict(rows=log.rows, last_champion=_last_tested(metrics.champion_score,
+                                                                      progress["last_champion"]))
             bar.update(int(min(steps.min(), plan.total_steps)) - bar.n)
-            bar.set_postfix(generation=generation, champion=f"{max(progress['last_champion']):.1f}")
+            bar.set_postfix(generation=generation, champion=f"{max((c for c in progress['last_champion'] if c is not None), default=float('nan')):.1f}")
             if generation // plan.checkpoint_every > saved_generation // plan.checkpoint_every:
                 saving = time.perf_counter()
                 log.sync()

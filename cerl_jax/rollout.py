@@ -29,13 +29,13 @@ class Rollout:
 
 
 def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool | int = True,
-                 max_steps: int | None = None) -> Rollout:
+                 max_steps: int | None = None, active=None) -> Rollout:
     """One episode for each of the N stacked `actors`, with Gaussian action noise of std `noise_std` (N,).
 
     Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination,
     on a non-finite step or after `max_steps` (default `task.max_episode_steps`: truncation); the loop stops
     once every episode has ended. `collect` records the transitions of every env (True), of none (False) or
-    of the first `collect`.
+    of the first `collect`. Envs whose `active` (N,) flag is False take no step (return and length 0).
     """
     num_envs = jax.tree.leaves(actors)[0].shape[0]
     num_record = num_envs if collect is True else int(collect)
@@ -83,7 +83,8 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
         ended = ended | terminated | truncated | broken
         return t + 1, next_state, ended, returns, lengths, record, valid
 
-    carry = (jnp.zeros((), jnp.int32), env_state, jnp.zeros(num_envs, bool), jnp.zeros(num_envs, jnp.float32),
+    inactive = jnp.zeros(num_envs, bool) if active is None else ~jnp.broadcast_to(jnp.asarray(active, bool), (num_envs,))
+    carry = (jnp.zeros((), jnp.int32), env_state, inactive, jnp.zeros(num_envs, jnp.float32),
              jnp.zeros(num_envs, jnp.int32), record, valid)
     _, _, _, returns, lengths, record, valid = jax.lax.while_loop(cond, body, carry)
     return Rollout(returns, lengths, record, valid)
@@ -94,9 +95,11 @@ def repeat_actors(actors, episodes: int):
     return jax.tree.map(lambda x: jnp.repeat(x, episodes, axis=0), actors)
 
 
-def evaluate(task, networks: Networks, actors, key, episodes: int, max_steps: int | None = None):
-    """Mean noise-free return of each of the M stacked actors over `episodes` episodes: shape (M,)."""
+def evaluate(task, networks: Networks, actors, key, episodes: int, max_steps: int | None = None, active=True):
+    """Mean noise-free return of each of the M stacked actors over `episodes` episodes: shape (M,).
+
+    With `active` False (a traced flag) nothing is stepped and the returns are 0."""
     num_actors = jax.tree.leaves(actors)[0].shape[0]
     result = run_episodes(task, networks, repeat_actors(actors, episodes), key, 0.0, collect=False,
-                          max_steps=max_steps)
+                          max_steps=max_steps, active=active)
     return result.returns.reshape(num_actors, episodes).mean(axis=1), result.env_steps

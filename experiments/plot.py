@@ -36,8 +36,9 @@ def load_curves(run_dir: pathlib.Path, metric: str):
     x, curves = x_column(metric), {}
     for rows in rows_by_member(run_dir).values():
         label = " ".join([record["algo"], *(f"{n}={rows[0][n]}" for n in swept)])
-        curves.setdefault(label, []).append((np.array([float(r[x]) for r in rows]),
-                                             np.array([float(r[metric]) for r in rows])))
+        steps, values = np.array([float(r[x]) for r in rows]), np.array([float(r[metric]) for r in rows])
+        tested = np.isfinite(values)  # with test_every > 1 the untested generations hold NaN scores
+        curves.setdefault(label, []).append((steps[tested], values[tested]))
     return curves
 
 

@@ -115,6 +115,39 @@ def test_sequential_test_scores_this_generations_champion():
     assert np.isfinite(float(m.champion_score)) and m.learner_test.shape == (config.num_learners,)
 
 
+@pytest.mark.parametrize("concurrent", [True, False])
+def test_testing_every_other_generation_leaves_training_unchanged(trajectory, concurrent):
+    """test_every=2: generations 2 and 4 log NaN test scores and step no test episode; training is identical."""
+    states, metrics = trajectory
+    config = CONFIG.replace(test_every=2, concurrent_test=concurrent)
+    state = cerl.init(jax.random.PRNGKey(0), config, TASK)
+    best = []
+    for g in range(1, 5):
+        state, m = step_fn(config)(state)
+        assert np.isnan(m.champion_score) == (g % 2 == 0) and np.all(np.isnan(m.learner_test) == (g % 2 == 0))
+        if concurrent:  # the same batch and keys: the training rollouts and updates match the every-generation run
+            ref = metrics[g - 1]
+            for name in ("env_steps", "fitness", "learner_value", "critic_loss", "buffer_size"):
+                np.testing.assert_array_equal(getattr(m, name), getattr(ref, name))
+            if g % 2:
+                np.testing.assert_array_equal(m.champion_score, ref.champion_score)
+        best.append(float(np.nanmax([float(m.champion_score), *best, -np.inf])))
+    assert float(state.best_score) == best[-1]  # untested generations never change the best
+
+
+def test_inactive_envs_take_no_step():
+    from cerl_jax import rollout
+    from cerl_jax.cerl import task_networks
+    nets = task_networks(TASK, CONFIG)
+    actors = jax.vmap(lambda k: nets.init_actor(k, TASK.obs_size))(jax.random.split(jax.random.PRNGKey(1), 4))
+    key, noise = jax.random.PRNGKey(2), jnp.full(4, 0.1)
+    every = rollout.run_episodes(TASK, nets, actors, key, noise)
+    some = rollout.run_episodes(TASK, nets, actors, key, noise, active=jnp.array([True, False, True, False]))
+    np.testing.assert_array_equal(some.lengths, every.lengths * jnp.array([1, 0, 1, 0]))
+    np.testing.assert_array_equal(some.returns, every.returns * jnp.array([1, 0, 1, 0]))
+    assert not some.valid[:, 1].any() and np.array_equal(some.valid[:, 0], every.valid[:, 0])
+
+
 def test_sweep_of_two_seeds_equals_separate_runs():
     members = sweep.grid(CONFIG, seeds=[3, 4], overrides={"ucb_c": [0.0, 5.0]})
     assert [(m["seed"], m["ucb_c"]) for m in members] == [(3, 0.0), (3, 5.0), (4, 0.0), (4, 5.0)]

@@ -252,6 +252,18 @@ def test_plot(full_run, tmp_path):
     x, y = next(iter(curves.values()))[0]
     np.testing.assert_allclose(x, [float(r["champion_steps"]) for r in first])  # scores sit where selected
     np.testing.assert_allclose(y, [float(r["champion_score"]) for r in first])
+    # Untested generations (test_every > 1) hold NaN scores: the curve skips them.
+    untested = tmp_path / "untested"
+    untested.mkdir()
+    shutil.copy(full_run[0] / "config.json", untested / "config.json")
+    with open(full_run[0] / "metrics.csv") as src, open(untested / "metrics.csv", "w", newline="") as dst:
+        reader = csv.DictReader(src)
+        writer = csv.DictWriter(dst, reader.fieldnames, lineterminator="\n")
+        writer.writeheader()
+        for row in reader:
+            writer.writerow(dict(row, champion_score="nan") if int(row["generation"]) % 2 == 0 else row)
+    x_kept, y_kept = next(iter(plot.load_curves(untested, "champion_score").values()))[0]
+    assert np.all(np.isfinite(y_kept)) and 0 < len(y_kept) < len(y)
     out = tmp_path / "curves.png"
     plot.main([str(full_run[0]), "--out", str(out)])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -269,6 +281,11 @@ def test_plot(full_run, tmp_path):
     text = table.read_text()
     assert text.splitlines()[0].count("gamma") == len(gammas)
     assert f"{expected.mean(0)[0]:.2f} +- {expected.std(0)[0]:.2f}" in text
+
+
+def test_summary_keeps_each_members_last_tested_score():
+    scores = np.array([[1.0, np.nan], [np.nan, np.nan], [3.0, np.nan]])
+    assert experiment._last_tested(scores, [None, 7.0]) == [3.0, 7.0]
 
 
 def test_scripts_help():
