@@ -708,7 +708,8 @@ def execute(plan: Plan) -> dict:
             progress = dict(rows=log.rows, last_champion=_last_tested(metrics.champion_score,
                                                                       progress["last_champion"]))
             bar.update(int(min(steps.min(), plan.total_steps)) - bar.n)
-            bar.set_postfix(generation=generation, champion=f"{max((c for c in progress['last_champion'] if c is not None), default=float('nan')):.1f}")
+            tested = [c for c in progress["last_champion"] if c is not None]
+            bar.set_postfix(generation=generation, champion=f"{max(tested, default=float('nan')):.1f}")
             if generation // plan.checkpoint_every > saved_generation // plan.checkpoint_every:
                 saving = time.perf_counter()
                 log.sync()
