@@ -61,24 +61,13 @@ def main():
     a = p.parse_args()
 
     import jax
-    import jax.numpy as jnp
 
-    from cerl_jax import portfolio, replay
-    from cerl_jax.config import CERLConfig
-    from cerl_jax.networks import make_networks
+    from cerl_jax import portfolio
+    from portfolio_update import paper_sized
 
     out = pathlib.Path(a.out or tempfile.mkdtemp())
     out.mkdir(parents=True, exist_ok=True)
-    gammas = tuple(jnp.resize(jnp.array([0.9, 0.99, 0.997, 0.9995]), (a.learners,)).tolist())
-    config, obs, act, capacity = CERLConfig(gammas=gammas, buffer_capacity=100_000), 244, 17, 100_000
-    networks = make_networks(act, -0.4, 0.4, config.hidden_sizes)
-    learners = portfolio.init_portfolio(jax.random.PRNGKey(0), networks, obs, config)
-    k = jax.random.split(jax.random.PRNGKey(1), 4)
-    data = replay.Transition(jax.random.normal(k[0], (capacity, obs)),
-                             jax.random.uniform(k[1], (capacity, act), minval=-0.4, maxval=0.4),
-                             jax.random.normal(k[2], (capacity,)), jax.random.normal(k[3], (capacity, obs)),
-                             jnp.zeros(capacity, bool), jnp.zeros(capacity, bool))
-    buffer = replay.ReplayBuffer(data, jnp.zeros((), jnp.int32), jnp.asarray(capacity, jnp.int32))
+    config, networks, learners, buffer = paper_sized(a.learners)
     train = jax.jit(lambda s, key: portfolio.train(s, buffer, key, a.cycles, networks, config)[0])
     learners = jax.block_until_ready(train(learners, jax.random.PRNGKey(2)))  # compile and warm up
     with jax.profiler.trace(str(out / "trace"), create_perfetto_trace=True):

@@ -11,6 +11,21 @@ from cerl_jax.config import CERLConfig
 from cerl_jax.networks import make_networks
 
 
+def paper_sized(learners: int = 4, obs: int = 244, act: int = 17, capacity: int = 100_000):
+    """(config, networks, stacked learners, a full buffer of random transitions) at the paper's sizes."""
+    gammas = tuple(jnp.resize(jnp.array([0.9, 0.99, 0.997, 0.9995]), (learners,)).tolist())
+    config = CERLConfig(gammas=gammas, buffer_capacity=capacity)
+    nets = make_networks(act, -1.0, 1.0, config.hidden_sizes)
+    portfolio_state = portfolio.init_portfolio(jax.random.PRNGKey(0), nets, obs, config)
+    ks = jax.random.split(jax.random.PRNGKey(1), 5)
+    data = replay.Transition(jax.random.normal(ks[0], (capacity, obs)),
+                             jax.random.uniform(ks[1], (capacity, act), minval=-1),
+                             jax.random.normal(ks[2], (capacity,)), jax.random.normal(ks[3], (capacity, obs)),
+                             jnp.zeros(capacity, bool), jnp.zeros(capacity, bool))
+    buf = replay.ReplayBuffer(data, jnp.zeros((), jnp.int32), jnp.asarray(capacity, jnp.int32))
+    return config, nets, portfolio_state, buf
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--learners", type=int, default=4)
@@ -19,16 +34,7 @@ def main():
     p.add_argument("--act", type=int, default=17)
     p.add_argument("--capacity", type=int, default=100_000)
     a = p.parse_args()
-    gammas = tuple(jnp.resize(jnp.array([0.9, 0.99, 0.997, 0.9995]), (a.learners,)).tolist())
-    config = CERLConfig(gammas=gammas, buffer_capacity=a.capacity)
-    nets = make_networks(a.act, -1.0, 1.0, config.hidden_sizes)
-    learners = portfolio.init_portfolio(jax.random.PRNGKey(0), nets, a.obs, config)
-    ks = jax.random.split(jax.random.PRNGKey(1), 5)
-    cap = a.capacity
-    data = replay.Transition(jax.random.normal(ks[0], (cap, a.obs)), jax.random.uniform(ks[1], (cap, a.act), minval=-1),
-                             jax.random.normal(ks[2], (cap,)), jax.random.normal(ks[3], (cap, a.obs)),
-                             jnp.zeros(cap, bool), jnp.zeros(cap, bool))
-    buf = replay.ReplayBuffer(data, jnp.zeros((), jnp.int32), jnp.asarray(cap, jnp.int32))
+    config, nets, learners, buf = paper_sized(a.learners, a.obs, a.act, a.capacity)
     cycles = a.steps // config.policy_delay
     train = jax.jit(lambda l, k: portfolio.train(l, buf, k, cycles, nets, config)[0])
     t = time.time(); learners = jax.block_until_ready(train(learners, jax.random.PRNGKey(2))); compile_s = time.time() - t

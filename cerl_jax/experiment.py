@@ -30,8 +30,8 @@ from cerl_jax.config import CERLConfig
 DEFAULT_SEEDS = (2018, 2019, 2020, 2021, 2022)
 # Settings that define a run: a resumed run must keep them.
 IDENTITY = ("task", "backend", "algo", "baseline_gamma", "seeds", "sweep")
-# Settings that only steer a run: a resumed run may change them (unset, they keep the saved values).
 DEFAULT_COMPILATION_CACHE = "~/.cache/cerl_jax/xla"
+# Settings that only steer a run: a resumed run may change them (unset, they keep the saved values).
 CONTROL_DEFAULTS = dict(generations_per_call=1, checkpoint_every=20, keep_checkpoints=3, devices=1)
 
 

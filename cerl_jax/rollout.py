@@ -29,13 +29,13 @@ class Rollout:
 
 
 def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool | int = True,
-                 max_steps: int | None = None, active=None) -> Rollout:
+                 max_steps: int | None = None, active=True) -> Rollout:
     """One episode for each of the N stacked `actors`, with Gaussian action noise of std `noise_std` (N,).
 
     Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination,
     on a non-finite step or after `max_steps` (default `task.max_episode_steps`: truncation); the loop stops
     once every episode has ended. `collect` records the transitions of every env (True), of none (False) or
-    of the first `collect`. Envs whose `active` (N,) flag is False take no step (return and length 0).
+    of the first `collect`. Envs whose `active` flag (scalar or (N,)) is False take no step (return and length 0).
     """
     num_envs = jax.tree.leaves(actors)[0].shape[0]
     num_record = num_envs if collect is True else int(collect)
@@ -83,7 +83,7 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
         ended = ended | terminated | truncated | broken
         return t + 1, next_state, ended, returns, lengths, record, valid
 
-    inactive = jnp.zeros(num_envs, bool) if active is None else ~jnp.broadcast_to(jnp.asarray(active, bool), (num_envs,))
+    inactive = ~jnp.broadcast_to(jnp.asarray(active, bool), (num_envs,))  # these start as ended episodes
     carry = (jnp.zeros((), jnp.int32), env_state, inactive, jnp.zeros(num_envs, jnp.float32),
              jnp.zeros(num_envs, jnp.int32), record, valid)
     _, _, _, returns, lengths, record, valid = jax.lax.while_loop(cond, body, carry)
