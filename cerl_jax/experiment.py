@@ -422,7 +422,8 @@ def _truncate_rows(path: pathlib.Path, rows: int):
 
 
 class MetricsLog:
-    """metrics.csv (one row per member per generation) and TensorBoard scalars (x axis: generation)."""
+    """metrics.csv (one row per member per generation), timing.csv (one row per generation: the run's
+    wall-clock when its metrics reached the host) and TensorBoard scalars (x axis: generation)."""
 
     def __init__(self, run_dir: pathlib.Path, members: list, rows: int, generation: int, write: bool = True):
         self.path = run_dir / "metrics.csv"
@@ -433,6 +434,12 @@ class MetricsLog:
         if not write:
             return
         _truncate_rows(self.path, rows)
+        self.timing_path = run_dir / "timing.csv"
+        if self.timing_path.exists():
+            _truncate_rows(self.timing_path, rows // len(members))
+        self.timing = open(self.timing_path, "a", newline="")
+        if self.timing.tell() == 0:
+            self.timing.write("generation,elapsed_s\n")
         # TensorBoard tags keep only [A-Za-z0-9_.-/].
         self.labels = [(f"m{i}_seed{m['seed']}" + "".join(f"_{n}{_swept_cell(m[n])}" for n in self.swept))
                        .replace(":", "-") for i, m in enumerate(members)]
@@ -443,8 +450,8 @@ class MetricsLog:
         self.tensorboard = tensorboardX.SummaryWriter(str(run_dir / "tb"),
                                                       purge_step=generation + 1 if generation else None)
 
-    def append(self, metrics):
-        """Writes host `metrics` shaped (generations, members, ...)."""
+    def append(self, metrics, elapsed_s):
+        """Writes host `metrics` shaped (generations, members, ...) and each generation's `elapsed_s`."""
         if not self.write:
             self.rows += np.asarray(metrics.generation).size
             return
@@ -463,15 +470,19 @@ class MetricsLog:
                 for name, values in columns[1:]:
                     self.tensorboard.add_scalar(f"{name}/{self.labels[m]}", float(values[g, m]),
                                                 int(generations[g, m]))
+        for g, seconds in zip(generations[:, 0], elapsed_s):
+            self.timing.write(f"{int(g)},{float(seconds):.3f}\n")
         self.rows += generations.size
         self.file.flush()
+        self.timing.flush()
 
     def sync(self):
         """Makes the written rows durable (before a checkpoint records their count)."""
         if not self.write:
             return
-        self.file.flush()
-        os.fsync(self.file.fileno())
+        for file in (self.file, self.timing):
+            file.flush()
+            os.fsync(file.fileno())
         self.tensorboard.flush()
 
     def close(self):
@@ -479,6 +490,7 @@ class MetricsLog:
             return
         self.sync()
         self.file.close()
+        self.timing.close()
         self.tensorboard.close()
 
 
@@ -663,6 +675,8 @@ def _print_summary(summary: dict, swept: list):
           f"{summary['wall_clock_s']:.1f}s (compile {summary['compile_s']:.1f}s, checkpoints "
           f"{summary['checkpoint_s']:.1f}s), "
           f"{summary['env_steps_per_s']:.0f} env steps/s over all members")
+    if summary["run_wall_clock_s"] > summary["wall_clock_s"] + 0.5:
+        print(f"the run so far, earlier jobs included: {summary['run_wall_clock_s']:.1f}s wall-clock")
 
 
 def execute(plan: Plan) -> dict:
@@ -675,7 +689,8 @@ def execute(plan: Plan) -> dict:
         states, progress = restore_latest(plan.run_dir, _restore_target(config, task, members, mesh), members)
     else:
         states = _initial_states(config, task, members, mesh)
-        progress = dict(rows=0, last_champion=[None] * len(members))
+        progress = dict(rows=0, last_champion=[None] * len(members), elapsed_s=0.0)
+    before = float(progress.get("elapsed_s", 0.0))  # the run's wall-clock in earlier jobs, to their checkpoint
     primary = distribute.is_primary()  # with several processes, process 0 alone writes the files
     distribute.barrier("run checked")  # every process has looked at the run folder before any writes to it
     if primary:
@@ -689,6 +704,7 @@ def execute(plan: Plan) -> dict:
     log = MetricsLog(plan.run_dir, members, progress["rows"], generation, write=primary)
     program, bar, compile_s, checkpoint_s = None, None, 0.0, 0.0
     loop_start, steps_start = time.perf_counter(), int(steps.sum())
+    last_call = start
     try:
         while steps.min() < plan.total_steps:
             if program is None:
@@ -702,11 +718,14 @@ def execute(plan: Plan) -> dict:
                 loop_start = time.perf_counter()
             states, metrics = program(states)
             metrics = distribute.gather(metrics)
-            log.append(metrics)
+            now = time.perf_counter()  # the call's generations share its time evenly
+            log.append(metrics, before - start + np.linspace(last_call, now, plan.generations_per_call + 1)[1:])
+            last_call = now
             check_finite(metrics, members, manager.latest_step())
             steps, generation = np.asarray(metrics.env_steps[-1]), int(np.max(metrics.generation[-1]))
             progress = dict(rows=log.rows, last_champion=_last_tested(metrics.champion_score,
-                                                                      progress["last_champion"]))
+                                                                      progress["last_champion"]),
+                            elapsed_s=before + now - start)
             bar.update(int(min(steps.min(), plan.total_steps)) - bar.n)
             tested = [c for c in progress["last_champion"] if c is not None]
             bar.set_postfix(generation=generation, champion=f"{max(tested, default=float('nan')):.1f}")
@@ -735,6 +754,7 @@ def execute(plan: Plan) -> dict:
     taken = int(np.asarray(distribute.gather(states.env_steps)).sum()) - steps_start
     summary = _summary(plan, states, progress, dict(
         wall_clock_s=time.perf_counter() - start, compile_s=compile_s, checkpoint_s=checkpoint_s,
+        run_wall_clock_s=before + time.perf_counter() - start,  # earlier jobs included
         env_steps_per_s=taken / loop_s if taken and loop_s > 0 else 0.0))
     if not primary:
         return summary

@@ -1,4 +1,5 @@
-"""Champion score against env steps (mean and 95% CI over seeds, one curve per run folder) and allocation table."""
+"""Champion score against env steps or wall-clock (mean and 95% CI over seeds, one curve per run folder) and
+allocation table."""
 import argparse
 import csv
 import json
@@ -29,14 +30,29 @@ def rows_by_member(run_dir: pathlib.Path) -> dict:
     return members
 
 
-def load_curves(run_dir: pathlib.Path, metric: str):
-    """{label: [(env_steps, values) per seed]} of one run folder; sweep values join the algo in the label."""
+def elapsed_by_generation(run_dir: pathlib.Path) -> dict:
+    """{generation: the run's wall-clock seconds when its metrics were in} from timing.csv."""
+    path = run_dir / "timing.csv"
+    if not path.exists():
+        raise SystemExit(f"error: {run_dir} holds no timing.csv, which plotting against time needs")
+    with open(path, newline="") as file:
+        return {int(row["generation"]): float(row["elapsed_s"]) for row in csv.DictReader(file)}
+
+
+def load_curves(run_dir: pathlib.Path, metric: str, against: str = "steps"):
+    """{label: [(x, values) per seed]} of one run folder, x in env steps or (`against="time"`) seconds;
+    sweep values join the algo in the label."""
     record = json.loads((run_dir / "config.json").read_text())
     swept = list(record.get("sweep", {}))
     x, curves = x_column(metric), {}
+    elapsed = elapsed_by_generation(run_dir) if against == "time" else None
     for rows in rows_by_member(run_dir).values():
         label = " ".join([record["algo"], *(f"{n}={rows[0][n]}" for n in swept)])
-        steps, values = np.array([float(r[x]) for r in rows]), np.array([float(r[metric]) for r in rows])
+        values = np.array([float(r[metric]) for r in rows])
+        if elapsed is None:
+            steps = np.array([float(r[x]) for r in rows])
+        else:  # a test score counts from the generation that produced it
+            steps = np.array([elapsed[int(r["generation"])] for r in rows])
         tested = np.isfinite(values)  # with test_every > 1 the untested generations hold NaN scores
         curves.setdefault(label, []).append((steps[tested], values[tested]))
     return curves
@@ -54,9 +70,9 @@ def mean_ci(curves, num_points: int = 200):
     return grid, values.mean(0), t * values.std(0, ddof=1) / np.sqrt(n)
 
 
-def plot(run_dirs, out: str, metric: str = "champion_score"):
+def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "steps"):
     """Draws every run folder's curves into `out`; a label shared by several folders gets the folder's name."""
-    runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric)) for d in run_dirs]
+    runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric, against)) for d in run_dirs]
     labels = [label for _, curves in runs for label in curves]
     tasks = sorted({json.loads((d / "config.json").read_text())["task"] for d, _ in runs})
     figure, axis = plt.subplots(figsize=(7, 4.5))
@@ -66,7 +82,7 @@ def plot(run_dirs, out: str, metric: str = "champion_score"):
             grid, mean, half = mean_ci(curves)
             line, = axis.plot(grid, mean, label=f"{name}, {len(curves)} seed(s)")
             axis.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
-    axis.set_xlabel("environment steps")
+    axis.set_xlabel("environment steps" if against == "steps" else "wall-clock seconds (compile included)")
     axis.set_ylabel(metric.replace("_", " "))
     axis.set_title(", ".join(tasks))
     axis.legend()
@@ -108,6 +124,8 @@ def main(argv=None):
     parser.add_argument("--allocation_table", metavar="FILE.md",
                         help="also write each learner's cumulative share of the rollouts (the paper's Table 1)")
     parser.add_argument("--metric", default="champion_score", help="metrics.csv column to plot (default: %(default)s)")
+    parser.add_argument("--against", choices=("steps", "time"), default="steps",
+                        help="x axis: env steps, or the run's wall-clock from timing.csv (default: %(default)s)")
     args = parser.parse_args(argv)
     for run_dir in args.run_dirs:
         if not (pathlib.Path(run_dir) / "metrics.csv").exists():
@@ -115,7 +133,7 @@ def main(argv=None):
     if not (args.out or args.allocation_table):
         parser.error("give --out FILE.png, --allocation_table FILE.md or both")
     if args.out:
-        plot(args.run_dirs, args.out, args.metric)
+        plot(args.run_dirs, args.out, args.metric, args.against)
         print(f"wrote {args.out}")
     if args.allocation_table:
         pathlib.Path(args.allocation_table).write_text(allocation_table(args.run_dirs))

@@ -197,6 +197,8 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch
     shutil.rmtree(kept[-1])
     with open(run_dir / "metrics.csv", "a") as file:
         file.write("0,1,0.0,99,12")
+    with open(run_dir / "timing.csv", "a") as file:
+        file.write("99,1")
     experiment._PROGRAMS.clear()  # as a new process: the generation comes from the compilation cache
     try:
         summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET), "--compilation_cache", str(cache)])
@@ -206,6 +208,14 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch
     assert json.loads((run_dir / "config.json").read_text())["total_steps"] == BUDGET
     assert summary["best_score"] == json.loads((full_dir / "summary.json").read_text())["best_score"]
     assert ((run_dir / "best_champion.msgpack").read_bytes() == (full_dir / "best_champion.msgpack").read_bytes())
+    # timing.csv: one row per generation, the run's wall-clock rising across the resume.
+    with open(run_dir / "timing.csv", newline="") as file:
+        timing = list(csv.DictReader(file))
+    last_generation = max(int(r["generation"]) for r in read_rows(run_dir))
+    assert [int(r["generation"]) for r in timing] == list(range(1, last_generation + 1))
+    elapsed = [float(r["elapsed_s"]) for r in timing]
+    assert elapsed[0] > 0 and all(b > a for a, b in zip(elapsed, elapsed[1:]))
+    assert summary["run_wall_clock_s"] > summary["wall_clock_s"] > 0
 
 
 def test_stop_after_checkpoints_early_and_a_spread_run_resumes_to_the_same_results(full_run, tmp_path, capsys):
@@ -264,8 +274,18 @@ def test_plot(full_run, tmp_path):
             writer.writerow(dict(row, champion_score="nan") if int(row["generation"]) % 2 == 0 else row)
     x_kept, y_kept = next(iter(plot.load_curves(untested, "champion_score").values()))[0]
     assert np.all(np.isfinite(y_kept)) and 0 < len(y_kept) < len(y)
+    with pytest.raises(SystemExit, match="timing.csv"):  # that copy has no timing.csv
+        plot.load_curves(untested, "champion_score", against="time")
+    # Against time, each score sits at its generation's wall-clock.
+    with open(full_run[0] / "timing.csv", newline="") as file:
+        elapsed = {int(r["generation"]): float(r["elapsed_s"]) for r in csv.DictReader(file)}
+    x_time, y_time = next(iter(plot.load_curves(full_run[0], "champion_score", against="time").values()))[0]
+    np.testing.assert_allclose(x_time, [elapsed[int(r["generation"])] for r in first])
+    np.testing.assert_allclose(y_time, y)
     out = tmp_path / "curves.png"
     plot.main([str(full_run[0]), "--out", str(out)])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    plot.main([str(full_run[0]), "--out", str(out), "--against", "time"])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # The allocation table: each learner's share of all rollouts at the end, from the learner_count columns.
     gammas, rates = plot.allocation_rates(full_run[0])
