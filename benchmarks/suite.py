@@ -1,8 +1,9 @@
 """Every performance figure in one call: the TD3 update against a reference script, the generation's compile
-time, 1 seed against 5 vmapped seeds, the replay buffer's memory and a full Humanoid run; prints a table.
+time, 1 seed against 5 vmapped seeds, the replay buffer's memory, a late generation's phases and a full Humanoid
+run; prints a table.
 
 Usage: python benchmarks/suite.py --baseline PATH/td3_update_baseline.py [--full_steps 1000000] [--out DIR]
-       [--parts update,kernels,buffer,scaling,full]
+       [--parts update,kernels,buffer,scaling,phases,full]
 """
 import argparse
 import json
@@ -13,7 +14,7 @@ import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PARTS = ("update", "kernels", "buffer", "scaling", "full")
+PARTS = ("update", "kernels", "buffer", "scaling", "phases", "full")
 CHILD_ENV = dict(os.environ)  # the measurements get the accelerator; this process only counts bytes, on the CPU
 os.environ["JAX_PLATFORMS"] = "cpu"
 
@@ -108,6 +109,15 @@ def main():
                                 f"({res['env_steps_per_s']:,} env steps/s per seed)")
     if scaling and all("error" not in r for r in scaling.values()):
         row("5 seeds / 1 seed wall-clock", f"{scaling[5]['wall_s'] / scaling[1]['wall_s']:.2f}x")
+
+    if "phases" in parts:
+        res, _ = run_json([ROOT / "benchmarks" / "phases.py"], log, a.timeout)
+        results["phases"] = res
+        for name, t in ({} if "error" in res else res["phases"]).items():
+            row(f"late Humanoid generation ({res['env_steps']:,} env steps, {res['loop_steps']} loop steps): {name}",
+                f"{1000 * t['s']:,.0f} ms")
+        if "error" in res:
+            row("late Humanoid generation, phases", res["error"])
 
     if a.full_steps and "full" in parts:
         run_dir = out / f"humanoid-{a.full_steps}"

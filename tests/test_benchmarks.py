@@ -1,11 +1,18 @@
-"""The kernel profile's arithmetic: device events picked from a perfetto trace and summed per update step."""
+"""Benchmark helpers: the kernel profile's arithmetic and the phase timings' never-ending task."""
 import gzip
 import json
 import pathlib
 import sys
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 import kernels  # noqa: E402
+import phases  # noqa: E402
 
 
 def test_kernel_summary_counts_only_gpu_stream_events(tmp_path):
@@ -29,3 +36,12 @@ def test_kernel_summary_counts_only_gpu_stream_events(tmp_path):
     assert summary["kinds"]["gemm"] == dict(kernels=1.0, busy_us=12.0)
     assert summary["kinds"]["reduce"] == dict(kernels=0.5, busy_us=1.5)
     assert list(summary["top"]) == ["gemm_fusion_dot_1"]
+
+
+def test_never_ending_task_only_switches_termination_off():
+    task = envs.make("point")
+    state = task.reset(jax.random.PRNGKey(0)).replace(position=jnp.zeros(2), goal=jnp.array([0.05, 0.0]))
+    ended, running = task.step(state, jnp.zeros(2)), phases.never_ending(task).step(state, jnp.zeros(2))
+    assert float(ended.done) == 1.0 and float(running.done) == 0.0  # the point reached its goal
+    for a, b in zip(jax.tree.leaves(ended.replace(done=running.done)), jax.tree.leaves(running)):
+        np.testing.assert_array_equal(a, b)

@@ -1,0 +1,138 @@
+"""A late-training CERL generation taken apart: the rollout loop, the buffer insert, the updates, evolution and
+the host's logging, each timed alone, against the whole generation, on a task whose episodes last their limit."""
+import argparse
+import dataclasses
+import json
+import pathlib
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from cerl_jax import cerl, champion, population, portfolio, replay, rollout
+from cerl_jax.config import CERLConfig
+from cerl_jax.experiment import MetricsLog
+
+
+def never_ending(task):
+    """The task with termination switched off: every episode runs to the step limit (the physics is unchanged)."""
+    def step(state, action):
+        state = task.step(state, action)
+        return state.replace(done=jnp.zeros_like(state.done))
+
+    return dataclasses.replace(task, step=step)
+
+
+def seconds(fn, *args, repeats: int = 3):
+    """(first call incl. compile, fastest of `repeats` later calls) in seconds; `fn` must not donate `args`."""
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - start)
+    return first, min(times)
+
+
+def seconds_chained(fn, carry, *args, repeats: int = 3):
+    """As `seconds` for an `fn(carry, *args)` that donates `carry` and returns the next one first."""
+    start = time.perf_counter()
+    carry = jax.block_until_ready(fn(carry, *args))[0]
+    first, times = time.perf_counter() - start, []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        carry = jax.block_until_ready(fn(carry, *args))[0]
+        times.append(time.perf_counter() - start)
+    return (first, min(times)), carry
+
+
+def full_buffer(config: CERLConfig, task, key):
+    """A buffer filled to capacity with random transitions of the task's sizes."""
+    n, ks = config.buffer_capacity, jax.random.split(key, 4)
+    data = replay.Transition(jax.random.normal(ks[0], (n, task.obs_size)),
+                             jax.random.uniform(ks[1], (n, task.action_size), minval=-0.4, maxval=0.4),
+                             jax.random.normal(ks[2], (n,)), jax.random.normal(ks[3], (n, task.obs_size)),
+                             jnp.zeros(n, bool), jnp.zeros(n, bool))
+    return replay.ReplayBuffer(data, jnp.zeros((), jnp.int32), jnp.asarray(n, jnp.int32))
+
+
+def measure(task, config: CERLConfig, repeats: int = 3) -> dict:
+    """Seconds of each phase of one generation in which every episode runs `max_episode_steps` steps."""
+    task = never_ending(task)
+    nets = cerl.task_networks(task, config)
+    limit = cerl.episode_limit(config, task)
+    k, b = config.pop_size, config.rollout_size
+    tested = (1 + config.num_learners) * config.test_episodes
+    state = cerl.init(jax.random.PRNGKey(0), config, task)
+    state = state.replace(buffer=full_buffer(config, task, jax.random.PRNGKey(1)))
+    actors = jax.vmap(lambda key: nets.init_actor(key, task.obs_size))(jax.random.split(jax.random.PRNGKey(2),
+                                                                                       k + b + tested))
+    noise = jnp.concatenate([jnp.zeros(k), jnp.full(b, config.exploration_noise), jnp.zeros(tested)])
+    times, steps = {}, (k + b) * limit
+
+    def episodes(acts, nse):
+        return rollout.run_episodes(task, nets, acts, jax.random.PRNGKey(3), nse, collect=k + b, max_steps=limit)
+
+    roll = jax.jit(episodes)
+    times["rollout loop, training and test envs"] = seconds(roll, actors, noise, repeats=repeats)
+    first = jax.tree.map(lambda x: x[:k + b], actors)
+    times["rollout loop, training envs only"] = seconds(roll, first, noise[:k + b], repeats=repeats)
+    flat, valid = roll(first, noise[:k + b]).flat_transitions()
+    add = jax.jit(lambda buffer, rows, mask: (replay.add(buffer, rows, mask),), donate_argnums=0)
+    times["buffer insert"], buffer = seconds_chained(add, state.buffer, flat, valid, repeats=repeats)
+    state = state.replace(buffer=buffer)
+    cycles = int(steps * config.updates_per_step) // config.policy_delay
+    train = jax.jit(lambda learners, key: portfolio.train(learners, state.buffer, key, cycles, nets, config)[0])
+    times["updates"] = seconds(train, state.portfolio, jax.random.PRNGKey(4), repeats=repeats)
+    fitness = jnp.arange(k, dtype=jnp.float32)
+    evolve = jax.jit(lambda key, pop: (champion.select(pop, fitness), population.evolve(key, pop, fitness, config)))
+    times["selection and evolution"] = seconds(evolve, jax.random.PRNGKey(5), state.population, repeats=repeats)
+    whole = jax.jit(lambda s: cerl.generation(s, config, task), donate_argnums=0)
+    times["whole generation"], state = seconds_chained(whole, state, repeats=repeats)
+    metrics = jax.device_get(whole(state)[1])
+    stacked = jax.tree.map(lambda x: np.asarray(x)[None, None], metrics)  # (generations, members, ...)
+    with tempfile.TemporaryDirectory() as folder:
+        log = MetricsLog(pathlib.Path(folder), [dict(seed=0)], 0, 0)
+        start = time.perf_counter()
+        log.append(stacked, [0.0])
+        log.sync()
+        times["host: metrics.csv, timing.csv, TensorBoard"] = (0.0, time.perf_counter() - start)
+        log.close()
+    return dict(task=task.name, backend=task.backend, device=jax.devices()[0].device_kind, env_steps=steps,
+                updates=cycles * config.policy_delay, envs=dict(training=k + b, tested=tested),
+                loop_steps=limit, phases={n: dict(first_s=round(f, 3), s=round(s, 4)) for n, (f, s) in times.items()})
+
+
+def table(result: dict) -> str:
+    """Markdown rows: each phase's time and its share of the whole generation."""
+    whole = result["phases"]["whole generation"]["s"]
+    lines = [f"| phase ({result['device']}, {result['task']}, {result['env_steps']:,} env steps, "
+             f"{result['updates']:,} updates per learner) | ms | share of the generation |", "| --- | --- | --- |"]
+    for name, t in result["phases"].items():
+        lines.append(f"| {name} | {1000 * t['s']:.1f} | {t['s'] / whole:.0%} |")
+    return "\n".join(lines)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--task", default="humanoid")
+    p.add_argument("--backend", default=None)
+    p.add_argument("--small", action="store_true", help="tiny networks and buffer (a CPU check of the script)")
+    p.add_argument("--repeats", type=int, default=3)
+    a = p.parse_args()
+    config = CERLConfig()
+    if a.small:
+        config = config.replace(hidden_sizes=(16, 16), buffer_capacity=20_000, max_episode_steps=50)
+    task = envs.make(a.task, a.backend, config.max_episode_steps)
+    result = measure(task, config, a.repeats)
+    print(table(result))
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
