@@ -39,6 +39,13 @@ def elapsed_by_generation(run_dir: pathlib.Path) -> dict:
         return {int(row["generation"]): float(row["elapsed_s"]) for row in csv.DictReader(file)}
 
 
+def run_label(record: dict) -> str:
+    """The algorithm, with its learner's gamma for the single-learner baselines (td3, erl)."""
+    if record["algo"] in ("td3", "erl"):
+        return f"{record['algo']} gamma={record['config']['gammas'][0]}"
+    return record["algo"]
+
+
 def load_curves(run_dir: pathlib.Path, metric: str, against: str = "steps"):
     """{label: [(x, values) per seed]} of one run folder, x in env steps or (`against="time"`) seconds;
     sweep values join the algo in the label."""
@@ -47,7 +54,7 @@ def load_curves(run_dir: pathlib.Path, metric: str, against: str = "steps"):
     x, curves = x_column(metric), {}
     elapsed = elapsed_by_generation(run_dir) if against == "time" else None
     for rows in rows_by_member(run_dir).values():
-        label = " ".join([record["algo"], *(f"{n}={rows[0][n]}" for n in swept)])
+        label = " ".join([run_label(record), *(f"{n}={rows[0][n]}" for n in swept)])
         values = np.array([float(r[metric]) for r in rows])
         if elapsed is None:
             steps = np.array([float(r[x]) for r in rows])
@@ -70,18 +77,54 @@ def mean_ci(curves, num_points: int = 200):
     return grid, values.mean(0), t * values.std(0, ddof=1) / np.sqrt(n)
 
 
-def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "steps"):
-    """Draws every run folder's curves into `out`; a label shared by several folders gets the folder's name."""
+def check_poolable(run_dirs):
+    """Raises SystemExit unless the folders ran the same task and config, each seed in one folder only."""
+    records = [(d, json.loads((pathlib.Path(d) / "config.json").read_text())) for d in run_dirs]
+    first_dir, first = records[0]
+    seen = {}
+    for run_dir, record in records:
+        for key in ("task", "backend", "algo", "config", "sweep"):
+            if record.get(key) != first.get(key):
+                differ = key
+                if key == "config":
+                    names = sorted(set(record[key]) | set(first[key]))
+                    differ = ", ".join(n for n in names if record[key].get(n) != first[key].get(n))
+                raise SystemExit(f"error: --pool: {run_dir} and {first_dir} differ in {differ}")
+        for member in record["members"]:
+            member_key = json.dumps(member, sort_keys=True)
+            if member_key in seen:
+                raise SystemExit(f"error: --pool: {member} is in both {seen[member_key]} and {run_dir}")
+            seen[member_key] = run_dir
+
+
+def pooled(runs):
+    """[(label, curves)] with the curves of one label over all folders joined (checked by check_poolable)."""
+    joined, folders = {}, {}
+    for run_dir, curves_by_label in runs:
+        for label, curves in curves_by_label.items():
+            joined.setdefault(label, []).extend(curves)
+            folders.setdefault(label, []).append(run_dir)
+    for run_dirs in folders.values():
+        check_poolable(run_dirs)
+    return list(joined.items())
+
+
+def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "steps", pool: bool = False):
+    """Draws every run folder's curves into `out`; a label shared by several folders gets the folder's name,
+    unless `pool` joins the seeds of same-labelled folders into one curve."""
     runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric, against)) for d in run_dirs]
     labels = [label for _, curves in runs for label in curves]
     tasks = sorted({json.loads((d / "config.json").read_text())["task"] for d, _ in runs})
+    if pool:
+        named = pooled(runs)
+    else:
+        named = [(f"{label} ({run_dir.name})" if labels.count(label) > 1 else label, curves)
+                 for run_dir, curves_by_label in runs for label, curves in curves_by_label.items()]
     figure, axis = plt.subplots(figsize=(7, 4.5))
-    for run_dir, curves_by_label in runs:
-        for label, curves in curves_by_label.items():
-            name = f"{label} ({run_dir.name})" if labels.count(label) > 1 else label
-            grid, mean, half = mean_ci(curves)
-            line, = axis.plot(grid, mean, label=f"{name}, {len(curves)} seed(s)")
-            axis.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
+    for name, curves in named:
+        grid, mean, half = mean_ci(curves)
+        line, = axis.plot(grid, mean, label=f"{name}, {len(curves)} seed(s)")
+        axis.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
     axis.set_xlabel("environment steps" if against == "steps" else "wall-clock seconds (compile included)")
     axis.set_ylabel(metric.replace("_", " "))
     axis.set_title(", ".join(tasks))
@@ -101,19 +144,31 @@ def allocation_rates(run_dir: pathlib.Path):
     return gammas, counts / np.maximum(counts.sum(axis=1, keepdims=True), 1)
 
 
-def allocation_table(run_dirs) -> str:
-    """Markdown table (the paper's Table 1): mean +- std over seeds of each learner's cumulative share."""
-    lines = []
-    for run_dir in map(pathlib.Path, run_dirs):
-        gammas, rates = allocation_rates(run_dir)
+def allocation_table(run_dirs, pool: bool = False) -> str:
+    """Markdown table (the paper's Table 1): mean +- std over seeds of each learner's cumulative share; with
+    `pool`, one row per task and algorithm over all its folders."""
+    lines, groups = [], [[pathlib.Path(d)] for d in run_dirs]
+    if pool:  # one row per task and algorithm
+        by_kind = {}
+        for run_dir in map(pathlib.Path, run_dirs):
+            record = json.loads((run_dir / "config.json").read_text())
+            by_kind.setdefault((record["task"], run_label(record)), []).append(run_dir)
+        groups = list(by_kind.values())
+        for folders in groups:
+            check_poolable(folders)
+    for folders in groups:
+        found = [allocation_rates(d) for d in folders]
+        gammas, rates = found[0][0], np.concatenate([r for _, r in found])
         if not gammas:
             continue
+        run_dir = folders[0]
         task = json.loads((run_dir / "config.json").read_text())["task"]
         if not lines:
             lines = ["| task | " + " | ".join(f"gamma {g}" for g in gammas) + " |",
                      "| --- |" + " --- |" * len(gammas)]
         cells = [f"{m:.2f} +- {s:.2f}" for m, s in zip(rates.mean(0), rates.std(0))]
-        lines.append(f"| {task} ({run_dir.name}, {len(rates)} seed(s)) | " + " | ".join(cells) + " |")
+        where = " + ".join(d.name for d in folders)
+        lines.append(f"| {task} ({where}, {len(rates)} seed(s)) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -126,6 +181,9 @@ def main(argv=None):
     parser.add_argument("--metric", default="champion_score", help="metrics.csv column to plot (default: %(default)s)")
     parser.add_argument("--against", choices=("steps", "time"), default="steps",
                         help="x axis: env steps, or the run's wall-clock from timing.csv (default: %(default)s)")
+    parser.add_argument("--pool", action="store_true",
+                        help="join the seeds of run folders with the same algorithm and settings into one curve "
+                             "(and one allocation row): for programs split over jobs by seed")
     args = parser.parse_args(argv)
     for run_dir in args.run_dirs:
         if not (pathlib.Path(run_dir) / "metrics.csv").exists():
@@ -133,10 +191,10 @@ def main(argv=None):
     if not (args.out or args.allocation_table):
         parser.error("give --out FILE.png, --allocation_table FILE.md or both")
     if args.out:
-        plot(args.run_dirs, args.out, args.metric, args.against)
+        plot(args.run_dirs, args.out, args.metric, args.against, args.pool)
         print(f"wrote {args.out}")
     if args.allocation_table:
-        pathlib.Path(args.allocation_table).write_text(allocation_table(args.run_dirs))
+        pathlib.Path(args.allocation_table).write_text(allocation_table(args.run_dirs, args.pool))
         print(f"wrote {args.allocation_table}")
 
 

@@ -303,6 +303,49 @@ def test_plot(full_run, tmp_path):
     assert f"{expected.mean(0)[0]:.2f} +- {expected.std(0)[0]:.2f}" in text
 
 
+def _copy_run(source, target, seeds=None, **config_changes):
+    """A copy of a run folder's config.json and metrics.csv with its seeds renamed and config fields changed."""
+    target.mkdir()
+    record = json.loads((source / "config.json").read_text())
+    rename = dict(zip(record["seeds"], seeds or record["seeds"]))
+    record["seeds"] = [rename[s] for s in record["seeds"]]
+    record["members"] = [dict(m, seed=rename[m["seed"]]) for m in record["members"]]
+    record["config"].update(config_changes)
+    (target / "config.json").write_text(json.dumps(record))
+    with open(source / "metrics.csv") as src, open(target / "metrics.csv", "w", newline="") as dst:
+        reader = csv.DictReader(src)
+        writer = csv.DictWriter(dst, reader.fieldnames, lineterminator="\n")
+        writer.writeheader()
+        for row in reader:
+            writer.writerow(dict(row, seed=rename[int(row["seed"])]))
+    return target
+
+
+def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_path):
+    plot = load_script("plot")
+    first = full_run[0]
+    second = _copy_run(first, tmp_path / "second", seeds=[11, 12])
+    runs = [(d, plot.load_curves(d, "champion_score")) for d in (first, second)]
+    joined = dict(plot.pooled(runs))
+    assert sorted(joined) == ["cerl ucb_c=0.0", "cerl ucb_c=5.0"]
+    for label, curves in joined.items():  # each label: the first folder's 2 seeds, then the second's
+        assert len(curves) == 4
+        for got, expected in zip(curves, runs[0][1][label] + runs[1][1][label]):
+            np.testing.assert_array_equal(got[1], expected[1])
+    other = _copy_run(first, tmp_path / "other", seeds=[21, 22], tau=0.5)
+    with pytest.raises(SystemExit, match="differ in tau"):
+        plot.check_poolable([first, other])
+    with pytest.raises(SystemExit, match="is in both"):
+        plot.check_poolable([first, _copy_run(first, tmp_path / "again")])
+    table = tmp_path / "allocation.md"
+    out = tmp_path / "pooled.png"
+    plot.main([str(first), str(second), "--pool", "--out", str(out), "--allocation_table", str(table)])
+    rows = table.read_text().splitlines()[2:]
+    assert len(rows) == 1 and "run + second, 8 seed(s)" in rows[0]
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert plot.run_label(dict(algo="td3", config=dict(gammas=[0.997]))) == "td3 gamma=0.997"
+
+
 def test_summary_keeps_each_members_last_tested_score():
     scores = np.array([[1.0, np.nan], [np.nan, np.nan], [3.0, np.nan]])
     assert experiment._last_tested(scores, [None, 7.0]) == [3.0, 7.0]
