@@ -87,8 +87,13 @@ def measure(task, config: CERLConfig, repeats: int = 3) -> dict:
     times["buffer insert"], buffer = seconds_chained(add, state.buffer, flat, valid, repeats=repeats)
     state = state.replace(buffer=buffer)
     cycles = int(steps * config.updates_per_step) // config.policy_delay
-    train = jax.jit(lambda learners, key: portfolio.train(learners, state.buffer, key, cycles, nets, config)[0])
-    times["updates"] = seconds(train, state.portfolio, jax.random.PRNGKey(4), repeats=repeats)
+    train = jax.jit(lambda learners, buffer, key: portfolio.train(learners, buffer, key, cycles, nets, config)[0])
+    times["updates, cycle count known to the compiler"] = seconds(train, state.portfolio, state.buffer,
+                                                                  jax.random.PRNGKey(4), repeats=repeats)
+    # In a generation the count is a traced value: each cycle's loop test then waits on the device.
+    counted = jax.jit(lambda learners, buffer, key, n: portfolio.train(learners, buffer, key, n, nets, config)[0])
+    times["updates, cycle count traced (as in a generation)"] = seconds(
+        counted, state.portfolio, state.buffer, jax.random.PRNGKey(4), jnp.int32(cycles), repeats=repeats)
     fitness = jnp.arange(k, dtype=jnp.float32)
     evolve = jax.jit(lambda key, pop: (champion.select(pop, fitness), population.evolve(key, pop, fitness, config)))
     times["selection and evolution"] = seconds(evolve, jax.random.PRNGKey(5), state.population, repeats=repeats)
