@@ -109,26 +109,39 @@ def pooled(runs):
     return list(joined.items())
 
 
+def metric_name(metric: str, record: dict) -> str:
+    """A readable name of a metrics.csv column: learner_test_2 -> 'learner test, gamma 0.997'."""
+    stem, _, index = metric.rpartition("_")
+    gammas = record["config"]["gammas"]
+    if stem.startswith("learner_") and index.isdigit() and int(index) < len(gammas):
+        return f"{stem.replace('_', ' ')}, gamma {gammas[int(index)]}"
+    return metric.replace("_", " ")
+
+
 def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "steps", pool: bool = False):
-    """Draws every run folder's curves into `out`; a label shared by several folders gets the folder's name,
-    unless `pool` joins the seeds of same-labelled folders into one curve."""
-    runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric, against)) for d in run_dirs]
-    labels = [label for _, curves in runs for label in curves]
-    tasks = sorted({json.loads((d / "config.json").read_text())["task"] for d, _ in runs})
-    if pool:
-        named = pooled(runs)
-    else:
-        named = [(f"{label} ({run_dir.name})" if labels.count(label) > 1 else label, curves)
-                 for run_dir, curves_by_label in runs for label, curves in curves_by_label.items()]
+    """Draws every run folder's curves of each comma-separated `metric` into `out`; a label shared by several
+    folders gets the folder's name, unless `pool` joins the seeds of same-labelled folders into one curve."""
+    metrics = metric.split(",")
+    records = {pathlib.Path(d): json.loads((pathlib.Path(d) / "config.json").read_text()) for d in run_dirs}
+    tasks = sorted({record["task"] for record in records.values()})
     figure, axis = plt.subplots(figsize=(7, 4.5))
-    for name, curves in named:
-        grid, mean, half = mean_ci(curves)
-        line, = axis.plot(grid, mean, label=f"{name}, {len(curves)} seed(s)")
-        axis.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
+    for column in metrics:
+        runs = [(d, load_curves(d, column, against)) for d in records]
+        labels = [label for _, curves in runs for label in curves]
+        if pool:
+            named = pooled(runs)
+        else:
+            named = [(f"{label} ({run_dir.name})" if labels.count(label) > 1 else label, curves)
+                     for run_dir, curves_by_label in runs for label, curves in curves_by_label.items()]
+        suffix = f": {metric_name(column, next(iter(records.values())))}" if len(metrics) > 1 else ""
+        for name, curves in named:
+            grid, mean, half = mean_ci(curves)
+            line, = axis.plot(grid, mean, label=f"{name}{suffix}, {len(curves)} seed(s)")
+            axis.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
     axis.set_xlabel("environment steps" if against == "steps" else "wall-clock seconds (compile included)")
-    axis.set_ylabel(metric.replace("_", " "))
+    axis.set_ylabel(metric_name(metrics[0], next(iter(records.values()))) if len(metrics) == 1 else "score")
     axis.set_title(", ".join(tasks))
-    axis.legend()
+    axis.legend(fontsize="small")
     axis.grid(alpha=0.3)
     figure.tight_layout()
     figure.savefig(out, dpi=120)
@@ -178,7 +191,8 @@ def main(argv=None):
     parser.add_argument("--out", metavar="FILE.png", help="image to write")
     parser.add_argument("--allocation_table", metavar="FILE.md",
                         help="also write each learner's cumulative share of the rollouts (the paper's Table 1)")
-    parser.add_argument("--metric", default="champion_score", help="metrics.csv column to plot (default: %(default)s)")
+    parser.add_argument("--metric", default="champion_score",
+                        help="metrics.csv column(s) to plot, comma-separated (default: %(default)s)")
     parser.add_argument("--against", choices=("steps", "time"), default="steps",
                         help="x axis: env steps, or the run's wall-clock from timing.csv (default: %(default)s)")
     parser.add_argument("--pool", action="store_true",
@@ -186,8 +200,14 @@ def main(argv=None):
                              "(and one allocation row): for programs split over jobs by seed")
     args = parser.parse_args(argv)
     for run_dir in args.run_dirs:
-        if not (pathlib.Path(run_dir) / "metrics.csv").exists():
+        path = pathlib.Path(run_dir) / "metrics.csv"
+        if not path.exists():
             parser.error(f"{run_dir} holds no metrics.csv")
+        with open(path, newline="") as file:
+            columns = next(csv.reader(file), [])
+        unknown = [m for m in args.metric.split(",") if m not in columns]
+        if unknown:
+            parser.error(f"--metric {','.join(unknown)}: not a column of {path} (columns: {', '.join(columns)})")
     if not (args.out or args.allocation_table):
         parser.error("give --out FILE.png, --allocation_table FILE.md or both")
     if args.out:

@@ -11,6 +11,7 @@ import subprocess
 import sys
 
 import flax.serialization
+import jax
 import numpy as np
 import pytest
 
@@ -287,6 +288,14 @@ def test_plot(full_run, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     plot.main([str(full_run[0]), "--out", str(out), "--against", "time"])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out.unlink()
+    plot.main([str(full_run[0]), "--out", str(out), "--metric", "champion_score,learner_test_1"])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    record = json.loads((full_run[0] / "config.json").read_text())
+    assert plot.metric_name("learner_test_1", record) == "learner test, gamma 0.99"
+    assert plot.metric_name("pop_max", record) == "pop max"
+    with pytest.raises(SystemExit):
+        plot.main([str(full_run[0]), "--out", str(out), "--metric", "champion_scor"])
     # The allocation table: each learner's share of all rollouts at the end, from the learner_count columns.
     gammas, rates = plot.allocation_rates(full_run[0])
     last = {}
@@ -346,6 +355,24 @@ def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_pa
     assert plot.run_label(dict(algo="td3", config=dict(gammas=[0.997]))) == "td3 gamma=0.997"
 
 
+def test_evaluate_runs_the_saved_champion(full_run, tmp_path, capsys):
+    evaluate = load_script("evaluate")
+    run_dir, summary = full_run
+    task, _, config, saved = evaluate.load_champion(run_dir)
+    raw = flax.serialization.msgpack_restore((run_dir / "best_champion.msgpack").read_bytes())
+    assert saved["score"] == summary["best_score"] and saved["member"] == summary["best_member"]
+    for a, b in zip(jax.tree.leaves(saved["actor"]), jax.tree.leaves(raw["actor"])):  # the saved weights
+        np.testing.assert_array_equal(a, b)
+    result = evaluate.main([str(run_dir), "--episodes", "3", "--seed", "4"])
+    assert "over 3 episodes" in capsys.readouterr().out
+    assert len(result["returns"]) == 3 and 1 <= result["mean_length"] <= config.max_episode_steps
+    assert result["mean"] == pytest.approx(np.mean(result["returns"]))
+    assert evaluate.evaluate(run_dir, 3, seed=4)["returns"] == result["returns"]  # the seed fixes the episodes
+    assert evaluate.evaluate(run_dir, 3, seed=5)["returns"] != result["returns"]
+    with pytest.raises(SystemExit, match="no best_champion.msgpack"):
+        evaluate.load_champion(_copy_run(run_dir, tmp_path / "copy"))
+
+
 def test_summary_keeps_each_members_last_tested_score():
     scores = np.array([[1.0, np.nan], [np.nan, np.nan], [3.0, np.nan]])
     assert experiment._last_tested(scores, [None, 7.0]) == [3.0, 7.0]
@@ -355,7 +382,7 @@ def test_scripts_help():
     # Without the checkout on PYTHONPATH: the scripts find the package themselves.
     paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p and pathlib.Path(p).resolve() != ROOT]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))
-    names = ["humanoid", "hopper", "swimmer", "halfcheetah", "walker2d", "plot"]
+    names = ["humanoid", "hopper", "swimmer", "halfcheetah", "walker2d", "plot", "evaluate"]
     processes = [subprocess.Popen([sys.executable, f"experiments/{n}.py", "--help"], cwd=ROOT, env=env,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for n in names]
     outputs = {n: p.communicate(timeout=120) for n, p in zip(names, processes)}
