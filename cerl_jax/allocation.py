@@ -1,12 +1,15 @@
 """UCB resource manager (CERL paper Sec. 4, Eq. 1, Algorithm 2): which learner runs each of the b rollouts.
 
-Learner values are normalised by min-max into [0, 1], as the paper's text says; the original CERL code used
-(v - min) / (sum + 0.1), which misbehaves (negative or exploding scores) when returns are negative.
+The paper normalises the learner values into (0, 1) without saying how. "minmax" maps them onto [0, 1];
+"sum", the original code's, divides the values less the smallest by their sum plus 0.1, so the normalised
+values add up to less than 1 and the exploration bonus weighs relatively more.
 """
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+from cerl_jax.config import VALUE_NORMALISATIONS
 
 MAX_FINITE_SCORE = 1e30
 
@@ -35,15 +38,22 @@ def update_values(values, counts, slot_learner, slot_score, alpha):
     return values, counts
 
 
-def ucb_scores(values, counts, c) -> jax.Array:
-    """Eq. 1: U_i = vn_i + c * sqrt(ln(sum y) / y_i); untried learners get +inf.
-
-    vn is min-max normalised into [0, 1] (paper text), not (v - min) / (sum + 0.1) as in the original code."""
+def normalise_values(values, normalisation: str = "minmax") -> jax.Array:
+    """"minmax": (v - min) / (max - min), 0 when all are equal; "sum": (v - min) / (sum(v - min) + 0.1)."""
+    if normalisation not in VALUE_NORMALISATIONS:
+        raise ValueError(f"value normalisation {normalisation!r} is not one of {VALUE_NORMALISATIONS}")
     values = jnp.asarray(values, jnp.float32)
+    shifted = values - jnp.min(values)
+    if normalisation == "sum":
+        return shifted / (jnp.sum(shifted) + 0.1)
+    spread = jnp.max(shifted)
+    return jnp.where(spread > 0, shifted / jnp.where(spread > 0, spread, 1.0), 0.0)
+
+
+def ucb_scores(values, counts, c, normalisation: str = "minmax") -> jax.Array:
+    """Eq. 1: U_i = vn_i + c * sqrt(ln(sum y) / y_i), vn from `normalise_values`; untried learners get +inf."""
     counts = jnp.asarray(counts, jnp.float32)
-    low, high = jnp.min(values), jnp.max(values)
-    spread = high - low
-    normalised = jnp.where(spread > 0, (values - low) / jnp.where(spread > 0, spread, 1.0), 0.0)
+    normalised = normalise_values(values, normalisation)
     tried = counts > 0
     log_total = jnp.log(jnp.maximum(jnp.sum(counts), 1.0))
     bonus = c * jnp.sqrt(log_total / jnp.where(tried, counts, 1.0))
@@ -62,9 +72,9 @@ def allocation_probs(scores) -> jax.Array:
     return weights / jnp.sum(weights)
 
 
-def sample_allocation(key: jax.Array, values, counts, c, rollout_size: int) -> jax.Array:
+def sample_allocation(key: jax.Array, values, counts, c, rollout_size: int, normalisation: str = "minmax"):
     """Draw the b slots' learners i.i.d. from the UCB probabilities (a learner may get no slot)."""
-    probs = allocation_probs(ucb_scores(values, counts, c))
+    probs = allocation_probs(ucb_scores(values, counts, c, normalisation))
     return jax.random.categorical(key, jnp.log(probs), shape=(rollout_size,)).astype(jnp.int32)
 
 

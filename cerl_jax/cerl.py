@@ -173,7 +173,8 @@ def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_step
     cycles = jnp.floor(owed / config.policy_delay).astype(jnp.int32)
     learners, info = portfolio.train(learners, buffer, train_key, cycles, networks, config)
     # Recompute the allocation by UCB for the next generation.
-    new_allocation = allocation.sample_allocation(alloc_key, learners.value, learners.count, state.hparams.ucb_c, b)
+    new_allocation = allocation.sample_allocation(alloc_key, learners.value, learners.count, state.hparams.ucb_c, b,
+                                                  config.value_normalisation)
     return learners, buffer, new_allocation, dict(
         info=info, updates=cycles * config.policy_delay, update_debt=owed - cycles * config.policy_delay,
         bad_rows=bad_rows, slot_scores=slot_scores)

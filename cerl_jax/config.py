@@ -7,6 +7,7 @@ from typing import Tuple
 
 MUTATION_RULES = ("relative", "literal")
 ACTION_SQUASHES = ("tanh", "sigmoid")
+VALUE_NORMALISATIONS = ("minmax", "sum")
 
 
 def _fail(field: str, value, allowed: str):
@@ -58,6 +59,9 @@ class CERLConfig:
     exploration_noise: float = 0.1  # sigma of the learners' Gaussian action noise
     ucb_c: float = 0.9
     value_alpha: float = 0.2
+    # How learner values are normalised into (0, 1) for the UCB score: "minmax" (v - min) / (max - min);
+    # "sum" (v - min) / (sum(v - min) + 0.1), the original code's, which gives the exploration term more weight.
+    value_normalisation: str = "minmax"
 
     # Evaluation.
     test_episodes: int = 10  # champion (and learner) test episodes, without noise
@@ -144,6 +148,8 @@ class CERLConfig:
                 _fail(name, getattr(self, name), "must be True or False")
         if self.action_squash not in ACTION_SQUASHES:
             _fail("action_squash", self.action_squash, f"must be one of {ACTION_SQUASHES}")
+        if self.value_normalisation not in VALUE_NORMALISATIONS:
+            _fail("value_normalisation", self.value_normalisation, f"must be one of {VALUE_NORMALISATIONS}")
         number("updates_per_step", 0.0, allowed="must be >= 0")
         integer("learning_starts_batches", 0, "must be an integer >= 0")
         integer("buffer_capacity", 1, "must be an integer >= 1")

@@ -2,9 +2,11 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from cerl_jax import allocation
+from cerl_jax.config import CERLConfig
 
 update_jit = jax.jit(allocation.update_values)
 ucb_jit = jax.jit(allocation.ucb_scores)
@@ -73,6 +75,47 @@ def test_ucb_prefers_less_tried_learner_at_equal_values():
 def test_ucb_normalises_values_by_min_max():
     scores = np.asarray(ucb_jit(jnp.array([-10.0, -5.0, 10.0]), jnp.array([3, 3, 3]), 0.0))
     np.testing.assert_allclose(scores, [0.0, 0.25, 1.0], atol=1e-6)
+
+
+def original_allocation_probs(values, counts, c):
+    """The original code's UCB probabilities, written out in plain Python (all learners tried)."""
+    shifted = [v - min(values) for v in values]
+    normalised = [v / (sum(shifted) + 0.1) for v in shifted]
+    scores = [n + c * np.sqrt(np.log(sum(counts)) / y) for n, y in zip(normalised, counts)]
+    scores = [s - min(scores) + abs(min(scores)) for s in scores]  # its roulette wheel's shift (scores are >= 0)
+    if sum(scores) == 0:  # all equal at c = 0: the original then always drew learner 0; here the draw is uniform
+        return [1 / len(scores)] * len(scores)
+    return [s / sum(scores) for s in scores]
+
+
+@settings(max_examples=30, deadline=None)
+@given(data=st.data())
+def test_sum_normalisation_gives_the_original_codes_probabilities(data):
+    num_learners = data.draw(st.integers(2, 5), label="L")
+    values = data.draw(st.lists(st.floats(-5000, 5000, width=32), min_size=num_learners, max_size=num_learners))
+    counts = data.draw(st.lists(st.integers(1, 300), min_size=num_learners, max_size=num_learners))
+    c = data.draw(st.sampled_from([0.0, 0.9, 5.0]))
+    scores = allocation.ucb_scores(jnp.array(values, jnp.float32), jnp.array(counts), c, "sum")
+    got = np.asarray(probs_jit(scores))
+    np.testing.assert_allclose(got, original_allocation_probs(np.array(values, np.float64), counts, c),
+                               rtol=2e-4, atol=1e-6)
+
+
+def test_sum_normalisation_weighs_the_exploration_bonus_more_than_min_max():
+    values, counts = jnp.array([300.0, 4000.0, 4500.0, 4300.0]), jnp.array([200, 800, 850, 780])
+    minmax, total = (np.asarray(allocation.normalise_values(values, n)) for n in ("minmax", "sum"))
+    np.testing.assert_allclose(minmax, [0.0, 3700 / 4200, 1.0, 4000 / 4200], rtol=1e-6)
+    np.testing.assert_allclose(total, np.array([0.0, 3700, 4200, 4000]) / (11900 + 0.1), rtol=1e-6)
+    shares = [ucb_probs_with(values, counts, n)[0] for n in ("minmax", "sum")]
+    assert shares[1] > 1.5 * shares[0]  # the weakest learner keeps more rollouts under "sum"
+    with pytest.raises(ValueError, match="not one of"):
+        allocation.normalise_values(values, "max")
+    with pytest.raises(ValueError, match="value_normalisation"):
+        CERLConfig(value_normalisation="max")
+
+
+def ucb_probs_with(values, counts, normalisation):
+    return np.asarray(probs_jit(allocation.ucb_scores(values, counts, 0.9, normalisation)))
 
 
 def test_untried_learners_get_all_the_probability():
