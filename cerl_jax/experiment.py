@@ -6,6 +6,8 @@ import csv
 import dataclasses
 import datetime
 import functools
+import hashlib
+import importlib.metadata
 import json
 import os
 import pathlib
@@ -24,7 +26,7 @@ import tqdm
 from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
 import envs
-from cerl_jax import baselines, cerl, distribute, sweep
+from cerl_jax import __version__, baselines, cerl, distribute, sweep
 from cerl_jax.config import CERLConfig
 
 DEFAULT_SEEDS = (2018, 2019, 2020, 2021, 2022)
@@ -239,13 +241,29 @@ class Plan:
     run_dir: pathlib.Path
     resume: bool
     stop_after_s: float | None = None  # wall-clock after which the run checkpoints and stops early
+    code: tuple = ()  # code_record() of each distinct code version that ran the run, oldest first
 
     def record(self) -> dict:
         """The contents of config.json."""
         return _jsonable(dict(
             config=dataclasses.asdict(self.config), task=self.task, backend=self.backend, algo=self.algo,
             baseline_gamma=self.baseline_gamma, seeds=self.seeds, sweep=self.sweep, members=self.members,
-            total_steps=self.total_steps, **{k: getattr(self, k) for k in CONTROL_DEFAULTS}))
+            total_steps=self.total_steps, **{k: getattr(self, k) for k in CONTROL_DEFAULTS}, code=list(self.code)))
+
+
+def code_record() -> dict:
+    """What runs: the package version, a hash of the library's and the tasks' sources, and key library versions."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    digest = hashlib.sha256()
+    for path in sorted([*root.glob("cerl_jax/*.py"), *root.glob("envs/*.py")]):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    versions = {}
+    for name in ("jax", "flax", "optax", "brax", "mujoco-mjx"):
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return dict(version=__version__, source_sha256=digest.hexdigest()[:16], **versions)
 
 
 def _checkpoint_manager(run_dir: pathlib.Path, keep: int | None = None, writable: bool = False):
@@ -362,9 +380,10 @@ def prepare(args) -> Plan:
         run_dir = pathlib.Path(args.run_dir or f"runs/{task}-{algo}-{stamp}")
         if run_dir.exists() and any(run_dir.iterdir()):
             raise UsageError(f"run folder {run_dir} is not empty; continue it with --resume {run_dir}")
+    history, current = list(saved.get("code", [])) if saved else [], code_record()
     plan = Plan(config, task, backend, algo, gamma, seeds, sweeps, members, total_steps, run_dir=run_dir,
                 resume=resume is not None, stop_after_s=None if stop_after is None else 60.0 * stop_after,
-                **control)
+                code=tuple(history if history and history[-1] == current else history + [current]), **control)
     if saved:
         changed = _differences(plan, saved, saved_config)
         if changed:

@@ -4,6 +4,7 @@ import argparse
 import csv
 import json
 import pathlib
+import sys
 
 import matplotlib
 
@@ -90,6 +91,11 @@ def check_poolable(run_dirs):
                     names = sorted(set(record[key]) | set(first[key]))
                     differ = ", ".join(n for n in names if record[key].get(n) != first[key].get(n))
                 raise SystemExit(f"error: --pool: {run_dir} and {first_dir} differ in {differ}")
+        sources = {c.get("source_sha256") for c in record.get("code", [])} ^ {
+            c.get("source_sha256") for c in first.get("code", [])}
+        if sources:
+            print(f"warning: --pool: {run_dir} and {first_dir} ran different source code "
+                  f"(config.json's code records); pooling them anyway", file=sys.stderr)
         for member in record["members"]:
             member_key = json.dumps(member, sort_keys=True)
             if member_key in seen:

@@ -201,12 +201,18 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch
     with open(run_dir / "timing.csv", "a") as file:
         file.write("99,1")
     experiment._PROGRAMS.clear()  # as a new process: the generation comes from the compilation cache
+    record = json.loads((run_dir / "config.json").read_text())
+    older = dict(record["code"][0], version="0.0.1")
+    record["code"] = [older]  # as if an older version had started the run
+    (run_dir / "config.json").write_text(json.dumps(record))
     try:
         summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET), "--compilation_cache", str(cache)])
     finally:
         experiment.use_compilation_cache("off")
     assert (run_dir / "metrics.csv").read_text() == (full_dir / "metrics.csv").read_text()
     assert json.loads((run_dir / "config.json").read_text())["total_steps"] == BUDGET
+    current = json.loads(json.dumps(experiment.code_record()))
+    assert json.loads((run_dir / "config.json").read_text())["code"] == [older, current]  # every version that ran it
     assert summary["best_score"] == json.loads((full_dir / "summary.json").read_text())["best_score"]
     assert ((run_dir / "best_champion.msgpack").read_bytes() == (full_dir / "best_champion.msgpack").read_bytes())
     # timing.csv: one row per generation, the run's wall-clock rising across the resume.
@@ -330,7 +336,7 @@ def _copy_run(source, target, seeds=None, **config_changes):
     return target
 
 
-def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_path):
+def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_path, capsys):
     plot = load_script("plot")
     first = full_run[0]
     second = _copy_run(first, tmp_path / "second", seeds=[11, 12])
@@ -346,6 +352,17 @@ def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_pa
         plot.check_poolable([first, other])
     with pytest.raises(SystemExit, match="is in both"):
         plot.check_poolable([first, _copy_run(first, tmp_path / "again")])
+    # The run records the code that ran it; folders of other code pool with a warning.
+    code = json.loads((first / "config.json").read_text())["code"]
+    assert len(code) == 1 and code[0] == json.loads(json.dumps(experiment.code_record()))
+    assert len(code[0]["source_sha256"]) == 16 and code[0]["jax"] == jax.__version__
+    changed = tmp_path / "changed"
+    _copy_run(first, changed, seeds=[31, 32])
+    record = json.loads((changed / "config.json").read_text())
+    record["code"] = [dict(code[0], source_sha256="0" * 16)]
+    (changed / "config.json").write_text(json.dumps(record))
+    plot.check_poolable([first, changed])
+    assert "different source code" in capsys.readouterr().err
     table = tmp_path / "allocation.md"
     out = tmp_path / "pooled.png"
     plot.main([str(first), str(second), "--pool", "--out", str(out), "--allocation_table", str(table)])
