@@ -84,13 +84,17 @@ def check_poolable(run_dirs):
     first_dir, first = records[0]
     seen = {}
     for run_dir, record in records:
-        for key in ("task", "backend", "algo", "config", "sweep"):
+        for key in ("task", "backend", "algo", "sweep"):
             if record.get(key) != first.get(key):
-                differ = key
-                if key == "config":
-                    names = sorted(set(record[key]) | set(first[key]))
-                    differ = ", ".join(n for n in names if record[key].get(n) != first[key].get(n))
-                raise SystemExit(f"error: --pool: {run_dir} and {first_dir} differ in {differ}")
+                raise SystemExit(f"error: --pool: {run_dir} and {first_dir} differ in {key}")
+        shared = set(record["config"]) & set(first["config"])
+        differ = sorted(n for n in shared if record["config"][n] != first["config"][n])
+        if differ:
+            raise SystemExit(f"error: --pool: {run_dir} and {first_dir} differ in {', '.join(differ)}")
+        newer = sorted(set(record["config"]) ^ set(first["config"]))
+        if newer:  # fields added since: a field keeps the earlier behaviour at its default
+            print(f"warning: --pool: only one of {run_dir} and {first_dir} records {', '.join(newer)}; "
+                  f"pooling them as if the other ran with the default", file=sys.stderr)
         sources = {c.get("source_sha256") for c in record.get("code", [])} ^ {
             c.get("source_sha256") for c in first.get("code", [])}
         if sources:

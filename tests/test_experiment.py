@@ -363,6 +363,12 @@ def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_pa
     (changed / "config.json").write_text(json.dumps(record))
     plot.check_poolable([first, changed])
     assert "different source code" in capsys.readouterr().err
+    older = _copy_run(first, tmp_path / "older", seeds=[41, 42])  # from a version without one of today's fields
+    record = json.loads((older / "config.json").read_text())
+    del record["config"]["value_normalisation"]
+    (older / "config.json").write_text(json.dumps(record))
+    plot.check_poolable([first, older])
+    assert "records value_normalisation" in capsys.readouterr().err
     table = tmp_path / "allocation.md"
     out = tmp_path / "pooled.png"
     plot.main([str(first), str(second), "--pool", "--out", str(out), "--allocation_table", str(table)])
