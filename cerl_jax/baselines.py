@@ -6,9 +6,10 @@ from cerl_jax.config import CERLConfig
 ALGORITHMS = ("cerl", "erl", "td3", "ea")
 
 
-def td3(config: CERLConfig, gamma: float) -> CERLConfig:
-    """One TD3 learner, no population: each generation is one noisy episode, then one update per step."""
-    return config.replace(pop_size=0, gammas=(gamma,), rollout_size=1)
+def td3(config: CERLConfig, gamma: float, episodes: int = 1) -> CERLConfig:
+    """One TD3 learner, no population: each generation `episodes` noisy episodes stepped together (the paper's
+    TD3: one), then one update per env step."""
+    return config.replace(pop_size=0, gammas=(gamma,), rollout_size=episodes)
 
 
 def neuroevolution(config: CERLConfig) -> CERLConfig:
@@ -21,13 +22,18 @@ def erl(config: CERLConfig, gamma: float) -> CERLConfig:
     return config.replace(gammas=(gamma,))
 
 
-def configure(algorithm: str, config: CERLConfig, gamma: float | None = None) -> CERLConfig:
-    """The config of `algorithm` (one of ALGORITHMS); td3 and erl use `gamma` (default: 0.99)."""
+def configure(algorithm: str, config: CERLConfig, gamma: float | None = None, td3_episodes: int = 1) -> CERLConfig:
+    """The config of `algorithm` (one of ALGORITHMS); td3 and erl use `gamma` (default: 0.99), td3 `td3_episodes`."""
     if algorithm not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {algorithm!r}; valid: {', '.join(ALGORITHMS)}")
+    if isinstance(td3_episodes, bool) or not isinstance(td3_episodes, int) or td3_episodes < 1:
+        raise ValueError(f"td3_episodes={td3_episodes!r} is invalid: must be an integer >= 1 "
+                         "(the td3 baseline's episodes per generation)")
+    if td3_episodes != 1 and algorithm != "td3":
+        raise ValueError(f"td3_episodes={td3_episodes} applies to the td3 baseline only, not to {algorithm!r}")
     gamma = 0.99 if gamma is None else gamma
     if algorithm == "td3":
-        return td3(config, gamma)
+        return td3(config, gamma, td3_episodes)
     if algorithm == "erl":
         return erl(config, gamma)
     if algorithm == "ea":

@@ -165,6 +165,9 @@ def parser_for(task_name: str, total_steps: int, description: str | None = None,
                      help="cerl, or a baseline: erl (one learner), td3 (no population), ea (no learners) "
                           "(default: cerl)")
     run.add_argument("--baseline_gamma", type=float, help="discount of the erl and td3 learner (default: 0.99)")
+    run.add_argument("--td3_episodes", type=int, metavar="N",
+                     help="td3 baseline: noisy episodes stepped together per generation, each step then one update "
+                          "(default: 1, the paper's TD3; more cut the sequential env steps N-fold)")
     run.add_argument("--seeds", type=_list_of(int), metavar="S1,S2,...",
                      help=f"one sweep member per seed (default: {_show(DEFAULT_SEEDS)})")
     run.add_argument("--sweep", action="append", metavar="NAME=V1,V2,...",
@@ -230,6 +233,7 @@ class Plan:
     backend: str
     algo: str
     baseline_gamma: float | None
+    td3_episodes: int
     seeds: tuple
     sweep: dict
     members: list
@@ -247,7 +251,8 @@ class Plan:
         """The contents of config.json."""
         return _jsonable(dict(
             config=dataclasses.asdict(self.config), task=self.task, backend=self.backend, algo=self.algo,
-            baseline_gamma=self.baseline_gamma, seeds=self.seeds, sweep=self.sweep, members=self.members,
+            baseline_gamma=self.baseline_gamma, td3_episodes=self.td3_episodes, seeds=self.seeds, sweep=self.sweep,
+            members=self.members,
             total_steps=self.total_steps, **{k: getattr(self, k) for k in CONTROL_DEFAULTS}, code=list(self.code)))
 
 
@@ -345,11 +350,12 @@ def prepare(args) -> Plan:
     base_config = saved_config if resume else CERLConfig(drop_nonfinite_transitions=backend == "mjx")
     algo = setting("algo", "cerl")
     gamma = setting("baseline_gamma", None)
+    td3_episodes = setting("td3_episodes", 1)
     seeds = tuple(int(s) for s in setting("seeds", DEFAULT_SEEDS))
     sweeps = parse_sweep(args.sweep) if args.sweep else {
         name: [tuple(v) if name == "gammas" else v for v in values] for name, values in setting("sweep", {}).items()}
     try:
-        config = baselines.configure(algo, config_from_args(args, base_config), gamma)
+        config = baselines.configure(algo, config_from_args(args, base_config), gamma, td3_episodes)
         members = sweep.grid(config, seeds, sweeps)
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -381,8 +387,9 @@ def prepare(args) -> Plan:
         if run_dir.exists() and any(run_dir.iterdir()):
             raise UsageError(f"run folder {run_dir} is not empty; continue it with --resume {run_dir}")
     history, current = list(saved.get("code", [])) if saved else [], code_record()
-    plan = Plan(config, task, backend, algo, gamma, seeds, sweeps, members, total_steps, run_dir=run_dir,
-                resume=resume is not None, stop_after_s=None if stop_after is None else 60.0 * stop_after,
+    plan = Plan(config, task, backend, algo, gamma, td3_episodes, seeds, sweeps, members, total_steps,
+                run_dir=run_dir, resume=resume is not None,
+                stop_after_s=None if stop_after is None else 60.0 * stop_after,
                 code=tuple(history if history and history[-1] == current else history + [current]), **control)
     if saved:
         changed = _differences(plan, saved, saved_config)

@@ -41,9 +41,12 @@ def elapsed_by_generation(run_dir: pathlib.Path) -> dict:
 
 
 def run_label(record: dict) -> str:
-    """The algorithm, with its learner's gamma for the single-learner baselines (td3, erl)."""
+    """The algorithm, with its learner's gamma for the single-learner baselines (td3, erl) and td3's episodes
+    per generation where there are several."""
     if record["algo"] in ("td3", "erl"):
-        return f"{record['algo']} gamma={record['config']['gammas'][0]}"
+        label = f"{record['algo']} gamma={record['config']['gammas'][0]}"
+        episodes = record.get("td3_episodes") or 1
+        return label + (f" episodes={episodes}" if record["algo"] == "td3" and episodes > 1 else "")
     return record["algo"]
 
 

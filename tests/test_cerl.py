@@ -187,6 +187,22 @@ def test_baselines_are_configurations_of_the_same_generation(algorithm):
         assert int(m.generation_steps) <= CONFIG.pop_size * TASK.max_episode_steps
 
 
+def test_td3_baseline_can_step_several_episodes_per_generation():
+    config = baselines.configure("td3", CONFIG, 0.99, td3_episodes=3)
+    assert (config.pop_size, config.rollout_size) == (0, 3)
+    state, stored = cerl.init(jax.random.PRNGKey(2), config, TASK), 0
+    for generation in range(1, 4):
+        state, m = step_fn(config)(state)
+        stored += int(m.generation_steps)
+        assert int(m.learner_count[0]) == 3 * generation  # three learner rollouts per generation
+        assert 3 <= int(m.generation_steps) <= 3 * TASK.max_episode_steps
+        assert int(m.buffer_size) == stored
+    with pytest.raises(ValueError, match="td3_episodes"):
+        baselines.configure("td3", CONFIG, td3_episodes=0)
+    with pytest.raises(ValueError, match="td3 baseline only"):
+        baselines.configure("erl", CONFIG, td3_episodes=2)
+
+
 def test_nonfinite_transitions_are_flagged_or_dropped():
     """A task whose reward turns NaN: flagged by default, left out of the buffer with drop_nonfinite_transitions."""
     import dataclasses

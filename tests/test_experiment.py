@@ -111,6 +111,9 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     plan = experiment.prepare(parser.parse_args(["--algo", "td3", "--baseline_gamma", "0.98",
                                                  "--run_dir", str(tmp_path / "c")]))
     assert (plan.config.pop_size, plan.config.gammas, plan.config.rollout_size) == (0, (0.98,), 1)
+    plan = experiment.prepare(parser.parse_args(["--algo", "td3", "--td3_episodes", "10",
+                                                 "--run_dir", str(tmp_path / "c10")]))
+    assert (plan.config.rollout_size, plan.record()["td3_episodes"]) == (10, 10)
     # Non-finite MJX steps are left out by default on mjx, kept (and stop the run) elsewhere; a flag wins.
     assert plan.config.drop_nonfinite_transitions
     plan = experiment.prepare(parser.parse_args(["--drop_nonfinite_transitions", "false",
@@ -130,6 +133,8 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     (["--backend", "mjx"], "backend"),
     (["--total_steps", "0"], "total_steps"),
     (["--stop_after", "0"], "stop_after"),
+    (["--algo", "td3", "--td3_episodes", "0"], "td3_episodes"),
+    (["--td3_episodes", "4"], "td3_episodes"),
     (["--coordinator", "localhost:1234"], "--num_processes"),
     (["--coordinator", "localhost:1234", "--num_processes", "2", "--process_id", "2"], "process_id"),
 ])
@@ -376,6 +381,7 @@ def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_pa
     assert len(rows) == 1 and "run + second, 8 seed(s)" in rows[0]
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert plot.run_label(dict(algo="td3", config=dict(gammas=[0.997]))) == "td3 gamma=0.997"
+    assert plot.run_label(dict(algo="td3", td3_episodes=10, config=dict(gammas=[0.9]))) == "td3 gamma=0.9 episodes=10"
 
 
 def test_evaluate_runs_the_saved_champion(full_run, tmp_path, capsys):
