@@ -1,4 +1,6 @@
-"""Wall-clock of CERL generations on a real task with the paper's settings: compile time and env steps/s."""
+"""Wall-clock of CERL generations on a real task with the paper's settings: compile time and env steps/s.
+
+XLA_FLAGS in the environment apply; no compiled program is loaded from or kept in a cache."""
 import argparse
 import json
 import time
@@ -22,8 +24,12 @@ def main():
     config = CERLConfig()
     members = sweep.grid(config, list(range(a.seeds)))
     states = sweep.init(config, task, members)
+    t0 = time.time()
     run = jax.jit(lambda s: sweep.run(s, config, task, a.generations_per_call), donate_argnums=0)
-    t0 = time.time(); states, m = run(states); jax.block_until_ready(m); compile_s = time.time() - t0
+    run = run.lower(states).compile()
+    compile_s = time.time() - t0  # tracing, lowering and XLA's compile
+    states, m = run(states)
+    jax.block_until_ready(m)
     rows, t = [], time.time()
     while int(states.env_steps.min()) < a.steps:
         states, m = run(states)

@@ -1,9 +1,9 @@
 """Every performance figure in one call: the TD3 update against a reference script, the generation's compile
-time, 1 seed against 5 vmapped seeds, the replay buffer's memory, a late generation's phases and a full Humanoid
-run; prints a table.
+time, 1 seed against 5 vmapped seeds, the replay buffer's memory, a late generation's phases, the generation's
+compile under several XLA flags and a full Humanoid run; prints a table.
 
 Usage: python benchmarks/suite.py --baseline PATH/td3_update_baseline.py [--full_steps 1000000] [--out DIR]
-       [--parts update,kernels,buffer,scaling,phases,full]
+       [--parts update,kernels,buffer,scaling,phases,compile,full]
 """
 import argparse
 import json
@@ -14,22 +14,28 @@ import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PARTS = ("update", "kernels", "buffer", "scaling", "phases", "full")
+PARTS = ("update", "kernels", "buffer", "scaling", "phases", "compile", "full")
 CHILD_ENV = dict(os.environ)  # the measurements get the accelerator; this process only counts bytes, on the CPU
 os.environ["JAX_PLATFORMS"] = "cpu"
+# The compile part's XLA flags (added to any in XLA_FLAGS): fewer or no gemm autotuning runs, cuBLAS alone.
+COMPILE_FLAGS = ("", "--xla_gpu_autotune_level=0", "--xla_gpu_enable_triton_gemm=false",
+                 "--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false")
 
 
-def run_json(argv, log, timeout):
-    """Runs a benchmark process; returns its last JSON line (or an error record) and its wall-clock."""
+def run_json(argv, log, timeout, xla_flags=""):
+    """Runs a benchmark process (with `xla_flags` added); returns its last JSON line (or an error record) and its
+    wall-clock."""
+    env = dict(CHILD_ENV, XLA_FLAGS=f"{CHILD_ENV.get('XLA_FLAGS', '')} {xla_flags}".strip())
     start = time.perf_counter()
     try:
         done = subprocess.run([sys.executable, *map(str, argv)], cwd=ROOT, capture_output=True, text=True,
-                              timeout=timeout, env=CHILD_ENV)
+                              timeout=timeout, env=env)
     except subprocess.TimeoutExpired:
         return dict(error=f"timed out after {timeout}s"), time.perf_counter() - start
     wall = time.perf_counter() - start
     with open(log, "a") as file:
-        file.write(f"$ {' '.join(map(str, argv))}  [{wall:.1f}s, rc {done.returncode}]\n{done.stdout}\n{done.stderr}\n")
+        file.write(f"$ XLA_FLAGS='{env['XLA_FLAGS']}' {' '.join(map(str, argv))}  [{wall:.1f}s, rc {done.returncode}]\n"
+                   f"{done.stdout}\n{done.stderr}\n")
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
     if done.returncode or not lines:
         return dict(error=f"exit {done.returncode}: {done.stderr.strip()[-300:]}"), wall
@@ -56,6 +62,8 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baseline", help="the reference TD3 update script to compare with (skipped if not given)")
     p.add_argument("--scaling_steps", type=int, default=20_000, help="env steps of the 1-seed vs 5-seed runs")
+    p.add_argument("--compile_steps", type=int, default=20_000, help="env steps run after each compile of the "
+                   "compile part (its env steps/s show what a flag costs at run time)")
     p.add_argument("--full_steps", type=int, default=1_000_000, help="budget of the full Humanoid run (0: skip)")
     p.add_argument("--out", default="benchmark-results", help="folder for logs, the run folder and results.json")
     p.add_argument("--timeout", type=int, default=900, help="seconds allowed to each measurement")
@@ -119,6 +127,13 @@ def main():
         if "error" in res:
             row("late Humanoid generation, phases", res["error"])
 
+    for flags in COMPILE_FLAGS if "compile" in parts else ():
+        res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--steps", a.compile_steps], log, a.timeout, flags)
+        results.setdefault("compile", {})[flags or "default"] = res
+        row(f"Humanoid CERL generation compiled with {flags or 'default flags'}",
+            res.get("error") or f"compile {res['compile_s']} s, then {res['env_steps_per_s']:,} env steps/s over "
+                                f"{res['env_steps']:,} env steps")
+
     if a.full_steps and "full" in parts:
         run_dir = out / f"humanoid-{a.full_steps}"
         res, wall = run_json([ROOT / "experiments" / "humanoid.py", "--seeds", "2018", "--total_steps", a.full_steps,
@@ -131,7 +146,8 @@ def main():
                                     f"{summary['env_steps_per_s']:,.0f} env steps/s, final champion "
                                     f"{summary['members'][0]['final_champion_score']:.0f}")
 
-    results["device"] = next((r["device"] for r in results.values() if isinstance(r, dict) and "device" in r), "?")
+    found = [r for r in results.values() if isinstance(r, dict)] + list(results.get("compile", {}).values())
+    results["device"] = next((r["device"] for r in found if "device" in r), "?")
     (out / "results.json").write_text(json.dumps(results, indent=1))
     print(f"\n| measurement ({results['device']}) | figure |\n| --- | --- |")
     for name, value in rows:

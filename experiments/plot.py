@@ -44,7 +44,8 @@ def run_label(record: dict) -> str:
     """The algorithm, with its learner's gamma for the single-learner baselines (td3, erl) and td3's episodes
     per generation where there are several."""
     if record["algo"] in ("td3", "erl"):
-        label = f"{record['algo']} gamma={record['config']['gammas'][0]}"
+        swept = "gammas" in record.get("sweep", {})  # then each member's gamma joins the label as a sweep value
+        label = record["algo"] if swept else f"{record['algo']} gamma={record['config']['gammas'][0]}"
         episodes = record.get("td3_episodes") or 1
         return label + (f" episodes={episodes}" if record["algo"] == "td3" and episodes > 1 else "")
     return record["algo"]
@@ -126,6 +127,8 @@ def metric_name(metric: str, record: dict) -> str:
     """A readable name of a metrics.csv column: learner_test_2 -> 'learner test, gamma 0.997'."""
     stem, _, index = metric.rpartition("_")
     gammas = record["config"]["gammas"]
+    if "gammas" in record.get("sweep", {}):  # the members' gammas differ: the column's learner has no one gamma
+        gammas = ()
     if stem.startswith("learner_") and index.isdigit() and int(index) < len(gammas):
         return f"{stem.replace('_', ' ')}, gamma {gammas[int(index)]}"
     return metric.replace("_", " ")

@@ -305,6 +305,8 @@ def test_plot(full_run, tmp_path):
     record = json.loads((full_run[0] / "config.json").read_text())
     assert plot.metric_name("learner_test_1", record) == "learner test, gamma 0.99"
     assert plot.metric_name("pop_max", record) == "pop max"
+    assert plot.metric_name("learner_test_1", dict(record, sweep=dict(gammas=[[0.9, 0.9], [0.99, 0.99]]))) == \
+        "learner test 1"
     with pytest.raises(SystemExit):
         plot.main([str(full_run[0]), "--out", str(out), "--metric", "champion_scor"])
     # The allocation table: each learner's share of all rollouts at the end, from the learner_count columns.
@@ -382,6 +384,8 @@ def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_pa
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert plot.run_label(dict(algo="td3", config=dict(gammas=[0.997]))) == "td3 gamma=0.997"
     assert plot.run_label(dict(algo="td3", td3_episodes=10, config=dict(gammas=[0.9]))) == "td3 gamma=0.9 episodes=10"
+    swept = dict(algo="td3", td3_episodes=10, sweep=dict(gammas=[[0.9], [0.99]]), config=dict(gammas=[0.99]))
+    assert plot.run_label(swept) == "td3 episodes=10"
 
 
 def test_evaluate_runs_the_saved_champion(full_run, tmp_path, capsys):
