@@ -8,7 +8,7 @@ import time
 import jax
 
 import envs
-from cerl_jax import cerl, sweep
+from cerl_jax import sweep
 from cerl_jax.config import CERLConfig
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import envs
 from cerl_jax import cerl, champion, population, portfolio, replay, rollout
 from cerl_jax.config import CERLConfig
-from cerl_jax.experiment import MetricsLog
+from cerl_jax.run_folder import MetricsLog
 
 
 def never_ending(task):

@@ -9,7 +9,8 @@ import sys
 if importlib.util.find_spec("cerl_jax") is None:  # run from a checkout without installing
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from cerl_jax.experiment import Preset, main  # noqa: E402
+from cerl_jax.experiment import main  # noqa: E402
+from cerl_jax.flags import Preset  # noqa: E402
 
 MOTIVATING = Preset("motivating", "the motivating example: CERL with gammas 0.0,1.0 for 5M env steps",
                     config=dict(gammas=(0.0, 1.0)), run=dict(total_steps=5_000_000))

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from cerl_jax import experiment
+from cerl_jax import experiment, flags, run_folder
 from cerl_jax.config import CERLConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -82,7 +82,7 @@ def full_run(tmp_path_factory):
 
 
 def test_every_config_field_has_a_flag():
-    parser = experiment.parser_for("point", 100)
+    parser = flags.parser_for("point", 100)
     options = {s for action in parser._actions for s in action.option_strings}
     missing = [f.name for f in dataclasses.fields(CERLConfig) if f"--{f.name}" not in options]
     assert not missing
@@ -90,24 +90,24 @@ def test_every_config_field_has_a_flag():
 
 
 def test_flags_parse_into_the_config():
-    parser = experiment.parser_for("point", 100)
+    parser = flags.parser_for("point", 100)
     args = parser.parse_args(["--gammas", "0.5,0.9", "--bootstrap_truncation", "false", "--hidden_sizes", "8,8",
                               "--pop_size", "6", "--mutation_rule", "literal"])
-    assert experiment.config_from_args(args) == CERLConfig(
+    assert flags.config_from_args(args) == CERLConfig(
         gammas=(0.5, 0.9), bootstrap_truncation=False, hidden_sizes=(8, 8), pop_size=6, mutation_rule="literal")
-    assert experiment.config_from_args(parser.parse_args(["--bootstrap_truncation", "TRUE"])).bootstrap_truncation
-    assert experiment.config_from_args(parser.parse_args([])) == CERLConfig()
+    assert flags.config_from_args(parser.parse_args(["--bootstrap_truncation", "TRUE"])).bootstrap_truncation
+    assert flags.config_from_args(parser.parse_args([])) == CERLConfig()
 
 
 def test_presets_baselines_and_explicit_flags(tmp_path):
     hopper = load_script("hopper")
-    parser = experiment.parser_for("hopper", 1_500_000, presets=[hopper.MOTIVATING])
+    parser = flags.parser_for("hopper", 1_500_000, presets=[hopper.MOTIVATING])
     plan = experiment.prepare(parser.parse_args(["--small", "--motivating", "--pop_size", "6",
                                                  "--run_dir", str(tmp_path / "a")]))
     assert (plan.config.gammas, plan.config.pop_size, plan.config.hidden_sizes) == ((0.0, 1.0), 6, (32, 32))
     assert (plan.total_steps, plan.seeds, plan.backend) == (5_000, (2018,), "mjx")
     plan = experiment.prepare(parser.parse_args(["--motivating", "--run_dir", str(tmp_path / "b")]))
-    assert (plan.total_steps, plan.seeds, plan.config.gammas) == (5_000_000, experiment.DEFAULT_SEEDS, (0.0, 1.0))
+    assert (plan.total_steps, plan.seeds, plan.config.gammas) == (5_000_000, flags.DEFAULT_SEEDS, (0.0, 1.0))
     plan = experiment.prepare(parser.parse_args(["--algo", "td3", "--baseline_gamma", "0.98",
                                                  "--run_dir", str(tmp_path / "c")]))
     assert (plan.config.pop_size, plan.config.gammas, plan.config.rollout_size) == (0, (0.98,), 1)
@@ -119,7 +119,7 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     plan = experiment.prepare(parser.parse_args(["--drop_nonfinite_transitions", "false",
                                                  "--run_dir", str(tmp_path / "d")]))
     assert not plan.config.drop_nonfinite_transitions
-    plan = experiment.prepare(experiment.parser_for("point", 100).parse_args(["--run_dir", str(tmp_path / "e")]))
+    plan = experiment.prepare(flags.parser_for("point", 100).parse_args(["--run_dir", str(tmp_path / "e")]))
     assert not plan.config.drop_nonfinite_transitions
     assert not any(tmp_path.iterdir())  # preparing creates nothing
 
@@ -239,7 +239,7 @@ def test_stop_after_checkpoints_early_and_a_spread_run_resumes_to_the_same_resul
     assert not summary["finished"] and full_summary["finished"]
     assert all(m["generations"] == 1 for m in summary["members"])
     assert "--resume" in capsys.readouterr().out
-    assert experiment._latest_checkpoint(run_dir) == 1
+    assert run_folder.latest_checkpoint(run_dir) == 1
     summary = run_main(["--resume", str(run_dir)])
     assert summary["finished"]
     assert_same_rows(run_dir, full_dir)
@@ -471,7 +471,7 @@ def test_several_processes_give_the_single_device_results(full_run, tmp_path):
     assert "best member" in outputs[0][0] and "best member" not in outputs[1][0]  # process 0 alone reports
     assert_same_rows(run_dir, full_run[0])
     assert json.loads((run_dir / "config.json").read_text())["devices"] == 4
-    assert experiment._latest_checkpoint(run_dir) == json.loads((run_dir / "summary.json").read_text())[
+    assert run_folder.latest_checkpoint(run_dir) == json.loads((run_dir / "summary.json").read_text())[
         "members"][0]["generations"]
 
 

@@ -13,7 +13,7 @@ import types
 
 import pytest
 
-from cerl_jax import experiment
+from cerl_jax import experiment, flags
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BUDGET = 1200
@@ -173,7 +173,7 @@ def nothing_compiles(monkeypatch):
 
 def write_record(run_dir: pathlib.Path, argv: list):
     """config.json of the run that `argv` describes, as a run would leave it."""
-    plan = experiment.prepare(experiment.parser_for("point", BUDGET).parse_args(argv + ["--run_dir", str(run_dir)]))
+    plan = experiment.prepare(flags.parser_for("point", BUDGET).parse_args(argv + ["--run_dir", str(run_dir)]))
     run_dir.mkdir()
     (run_dir / "config.json").write_text(json.dumps(plan.record()))
 
