@@ -165,18 +165,22 @@ def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "ste
 
 
 def allocation_rates(run_dir: pathlib.Path):
-    """(gammas, per-seed cumulative allocation rates): each learner's share of all rollouts at the run's end."""
+    """{gammas: per-seed cumulative allocation rates}: each learner's share of all rollouts at the run's end,
+    the members grouped by their learners' gammas (one group unless the gammas were swept)."""
     record = json.loads((run_dir / "config.json").read_text())
-    gammas = record["config"]["gammas"]
-    last = [rows[-1] for rows in rows_by_member(run_dir).values()]
-    counts = np.array([[float(row[f"learner_count_{i}"]) for i in range(len(gammas))] for row in last])
-    return gammas, counts / np.maximum(counts.sum(axis=1, keepdims=True), 1)
+    groups = {}
+    for member, rows in zip(record["members"], rows_by_member(run_dir).values()):
+        gammas = tuple(member.get("gammas", record["config"]["gammas"]))
+        counts = np.array([float(rows[-1][f"learner_count_{i}"]) for i in range(len(gammas))])
+        groups.setdefault(gammas, []).append(counts / max(counts.sum(), 1))
+    return {gammas: np.array(rates) for gammas, rates in groups.items()}
 
 
 def allocation_table(run_dirs, pool: bool = False) -> str:
     """Markdown table (the paper's Table 1): mean +- std over seeds of each learner's cumulative share; with
-    `pool`, one row per task and algorithm over all its folders."""
-    lines, groups = [], [[pathlib.Path(d)] for d in run_dirs]
+    `pool`, one row per task and algorithm over all its folders. Columns name the gammas when every row has the
+    same; otherwise they are learner indices and each row names its gammas."""
+    groups = [[pathlib.Path(d)] for d in run_dirs]
     if pool:  # one row per task and algorithm
         by_kind = {}
         for run_dir in map(pathlib.Path, run_dirs):
@@ -185,18 +189,23 @@ def allocation_table(run_dirs, pool: bool = False) -> str:
         groups = list(by_kind.values())
         for folders in groups:
             check_poolable(folders)
+    rows = []  # (task, folders, gammas, rates)
     for folders in groups:
-        found = [allocation_rates(d) for d in folders]
-        gammas, rates = found[0][0], np.concatenate([r for _, r in found])
-        if not gammas:
-            continue
-        run_dir = folders[0]
-        task = json.loads((run_dir / "config.json").read_text())["task"]
-        if not lines:
-            lines = ["| task | " + " | ".join(f"gamma {g}" for g in gammas) + " |",
-                     "| --- |" + " --- |" * len(gammas)]
-        cells = [f"{m:.2f} +- {s:.2f}" for m, s in zip(rates.mean(0), rates.std(0))]
-        where = " + ".join(d.name for d in folders)
+        joined = {}
+        for run_dir in folders:
+            for gammas, rates in allocation_rates(run_dir).items():
+                joined.setdefault(gammas, []).append(rates)
+        task = json.loads((folders[0] / "config.json").read_text())["task"]
+        rows += [(task, folders, g, np.concatenate(r)) for g, r in joined.items() if g]
+    if not rows:
+        return "\n"
+    same = len({gammas for _, _, gammas, _ in rows}) == 1
+    width = max(len(gammas) for _, _, gammas, _ in rows)
+    names = [f"gamma {g}" for g in rows[0][2]] if same else [f"learner {i}" for i in range(width)]
+    lines = ["| task | " + " | ".join(names) + " |", "| --- |" + " --- |" * width]
+    for task, folders, gammas, rates in rows:
+        cells = [f"{m:.2f} +- {s:.2f}" for m, s in zip(rates.mean(0), rates.std(0))] + [""] * (width - len(gammas))
+        where = " + ".join(d.name for d in folders) + ("" if same else ", gammas " + ":".join(map(str, gammas)))
         lines.append(f"| {task} ({where}, {len(rates)} seed(s)) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -310,7 +310,7 @@ def test_plot(full_run, tmp_path):
     with pytest.raises(SystemExit):
         plot.main([str(full_run[0]), "--out", str(out), "--metric", "champion_scor"])
     # The allocation table: each learner's share of all rollouts at the end, from the learner_count columns.
-    gammas, rates = plot.allocation_rates(full_run[0])
+    ((gammas, rates),) = plot.allocation_rates(full_run[0]).items()
     last = {}
     with open(full_run[0] / "metrics.csv") as file:
         for row in csv.DictReader(file):
@@ -386,6 +386,23 @@ def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_pa
     assert plot.run_label(dict(algo="td3", td3_episodes=10, config=dict(gammas=[0.9]))) == "td3 gamma=0.9 episodes=10"
     swept = dict(algo="td3", td3_episodes=10, sweep=dict(gammas=[[0.9], [0.99]]), config=dict(gammas=[0.99]))
     assert plot.run_label(swept) == "td3 episodes=10"
+
+
+def test_allocation_table_of_a_gamma_sweep_has_a_row_per_gamma_set(tmp_path):
+    plot = load_script("plot")
+    run_dir = tmp_path / "swept"
+    run_dir.mkdir()
+    members = [dict(seed=1, gammas=[0.9, 0.99]), dict(seed=1, gammas=[0.5, 0.6]), dict(seed=2, gammas=[0.9, 0.99])]
+    (run_dir / "config.json").write_text(json.dumps(dict(task="point", members=members, sweep=dict(
+        gammas=[[0.9, 0.99], [0.5, 0.6]]), config=dict(gammas=[0.9, 0.99]))))
+    counts = [(3, 1), (1, 1), (1, 3)]  # each member's rollouts per learner at the end
+    with open(run_dir / "metrics.csv", "w") as file:
+        file.write("member,generation,learner_count_0,learner_count_1\n")
+        file.writelines(f"{m},1,{a},{b}\n" for m, (a, b) in enumerate(counts))
+    lines = plot.allocation_table([run_dir]).splitlines()
+    assert lines[0] == "| task | learner 0 | learner 1 |" and len(lines) == 4
+    assert lines[2] == "| point (swept, gammas 0.9:0.99, 2 seed(s)) | 0.50 +- 0.25 | 0.50 +- 0.25 |"
+    assert lines[3] == "| point (swept, gammas 0.5:0.6, 1 seed(s)) | 0.50 +- 0.00 | 0.50 +- 0.00 |"
 
 
 def test_evaluate_runs_the_saved_champion(full_run, tmp_path, capsys):
