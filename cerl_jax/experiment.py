@@ -26,7 +26,9 @@ from cerl_jax.run_folder import (CheckpointError, MetricsLog, checkpoint_manager
                                  save_checkpoint, swept_cell, write_champion, write_json)
 
 # Settings that define a run: a resumed run must keep them.
-IDENTITY = ("task", "backend", "algo", "baseline_gamma", "seeds", "sweep")
+IDENTITY = ("task", "backend", "algo", "baseline_gamma", "td3_episodes", "seeds", "sweep")
+# Those added since the first run records, with the value an older record's run had.
+ADDED_IDENTITY = dict(td3_episodes=1)
 
 
 class NonFiniteError(RuntimeError):
@@ -110,7 +112,7 @@ def _read_record(run_dir: pathlib.Path) -> dict:
         raise UsageError(f"--resume {run_dir}: no config.json there; is it a run folder?") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise UsageError(f"--resume {run_dir}: cannot read {path}: {error}") from None
-    keys = ("config", *IDENTITY)
+    keys = ("config", *(name for name in IDENTITY if name not in ADDED_IDENTITY))
     missing = [key for key in keys if key not in saved] if isinstance(saved, dict) else list(keys)
     if missing:
         raise UsageError(f"--resume {run_dir}: {path} is not a run record (it lacks {', '.join(missing)})")
@@ -133,6 +135,7 @@ def _differences(plan: Plan, saved: dict, saved_config: CERLConfig) -> list:
     changed = [(f.name, getattr(saved_config, f.name), getattr(plan.config, f.name))
                for f in dataclasses.fields(CERLConfig)
                if getattr(saved_config, f.name) != getattr(plan.config, f.name)]
+    saved = dict(ADDED_IDENTITY, **saved)
     changed += [(name, saved[name], getattr(plan, name)) for name in IDENTITY
                 if _jsonable(getattr(plan, name)) != saved[name]]
     return changed

@@ -178,6 +178,14 @@ def write_record(run_dir: pathlib.Path, argv: list):
     (run_dir / "config.json").write_text(json.dumps(plan.record()))
 
 
+def record_without(run_dir: pathlib.Path, argv: list, key: str):
+    """config.json of an older version that did not record `key`."""
+    write_record(run_dir, argv)
+    record = json.loads((run_dir / "config.json").read_text())
+    del record[key]
+    (run_dir / "config.json").write_text(json.dumps(record))
+
+
 def only_unfinished_checkpoint(run_dir: pathlib.Path):
     write_record(run_dir, FLAGS)
     (run_dir / "checkpoints" / f"3{TMP_SUFFIX}").mkdir(parents=True)
@@ -190,6 +198,9 @@ def only_unfinished_checkpoint(run_dir: pathlib.Path):
     (lambda d: (d.mkdir(), (d / "config.json").write_text("[1, 2]")), [], "not a run record"),
     (lambda d: write_record(d, FLAGS), ["--tau", "0.01"], "differs from the saved one in tau"),
     (lambda d: write_record(d, FLAGS), [], "no checkpoint in"),
+    (lambda d: record_without(d, FLAGS, "td3_episodes"), [], "no checkpoint in"),  # an older record still resumes
+    (lambda d: write_record(d, FLAGS + ["--algo", "td3", "--td3_episodes", "3"]), ["--td3_episodes", "2"],
+     "td3_episodes: saved 3, requested 2"),
     (only_unfinished_checkpoint, [], "no checkpoint in"),
 ])
 def test_bad_resume_folders_are_usage_errors_before_compiling(make, flags, named, tmp_path, capsys,
