@@ -13,6 +13,7 @@ import envs
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 import kernels  # noqa: E402
 import phases  # noqa: E402
+import suite  # noqa: E402
 
 
 def test_kernel_summary_counts_only_gpu_stream_events(tmp_path):
@@ -45,3 +46,16 @@ def test_never_ending_task_only_switches_termination_off():
     assert float(ended.done) == 1.0 and float(running.done) == 0.0  # the point reached its goal
     for a, b in zip(jax.tree.leaves(ended.replace(done=running.done)), jax.tree.leaves(running)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_suite_children_get_the_part_flags_after_the_callers(tmp_path, monkeypatch):
+    script = tmp_path / "flags.py"
+    script.write_text("import json, os; print('noise'); print(json.dumps(dict(flags=os.environ['XLA_FLAGS'])))")
+    monkeypatch.setitem(suite.CHILD_ENV, "XLA_FLAGS", "--xla_a=1")
+    result, _ = suite.run_json([script], tmp_path / "log", 60, "--xla_gpu_autotune_level=0")
+    assert result == dict(flags="--xla_a=1 --xla_gpu_autotune_level=0")
+    failing = tmp_path / "fail.py"
+    failing.write_text("raise SystemExit('broken')")
+    result, _ = suite.run_json([failing], tmp_path / "log", 60)
+    assert result["error"].startswith("exit 1") and "broken" in result["error"]
+    assert "XLA_FLAGS='--xla_a=1'" in (tmp_path / "log").read_text()
