@@ -40,12 +40,17 @@ def elapsed_by_generation(run_dir: pathlib.Path) -> dict:
         return {int(row["generation"]): float(row["elapsed_s"]) for row in csv.DictReader(file)}
 
 
+def gammas_swept(record: dict) -> bool:
+    """Whether the run's members have gammas of their own (a sweep over them), not the config's."""
+    return "gammas" in record.get("sweep", {})
+
+
 def run_label(record: dict) -> str:
     """The algorithm, with its learner's gamma for the single-learner baselines (td3, erl) and td3's episodes
     per generation where there are several."""
     if record["algo"] in ("td3", "erl"):
-        swept = "gammas" in record.get("sweep", {})  # then each member's gamma joins the label as a sweep value
-        label = record["algo"] if swept else f"{record['algo']} gamma={record['config']['gammas'][0]}"
+        # With swept gammas each member's gamma joins the label as a sweep value.
+        label = record["algo"] if gammas_swept(record) else f"{record['algo']} gamma={record['config']['gammas'][0]}"
         episodes = record.get("td3_episodes") or 1
         return label + (f" episodes={episodes}" if record["algo"] == "td3" and episodes > 1 else "")
     return record["algo"]
@@ -126,9 +131,7 @@ def pooled(runs):
 def metric_name(metric: str, record: dict) -> str:
     """A readable name of a metrics.csv column: learner_test_2 -> 'learner test, gamma 0.997'."""
     stem, _, index = metric.rpartition("_")
-    gammas = record["config"]["gammas"]
-    if "gammas" in record.get("sweep", {}):  # the members' gammas differ: the column's learner has no one gamma
-        gammas = ()
+    gammas = () if gammas_swept(record) else record["config"]["gammas"]  # swept: a column's learner has no one gamma
     if stem.startswith("learner_") and index.isdigit() and int(index) < len(gammas):
         return f"{stem.replace('_', ' ')}, gamma {gammas[int(index)]}"
     return metric.replace("_", " ")
@@ -168,10 +171,10 @@ def allocation_rates(run_dir: pathlib.Path):
     """{gammas: per-seed cumulative allocation rates}: each learner's share of all rollouts at the run's end,
     the members grouped by their learners' gammas (one group unless the gammas were swept)."""
     record = json.loads((run_dir / "config.json").read_text())
-    groups = {}
-    for member, rows in zip(record["members"], rows_by_member(run_dir).values()):
+    groups, rows = {}, rows_by_member(run_dir)
+    for index, member in enumerate(record["members"]):
         gammas = tuple(member.get("gammas", record["config"]["gammas"]))
-        counts = np.array([float(rows[-1][f"learner_count_{i}"]) for i in range(len(gammas))])
+        counts = np.array([float(rows[index][-1][f"learner_count_{i}"]) for i in range(len(gammas))])
         groups.setdefault(gammas, []).append(counts / max(counts.sum(), 1))
     return {gammas: np.array(rates) for gammas, rates in groups.items()}
 
