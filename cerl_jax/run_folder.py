@@ -35,7 +35,9 @@ def write_json(path: pathlib.Path, value):
 
 
 def _cell(value) -> str:
-    return repr(float(value)) if np.issubdtype(np.asarray(value).dtype, np.floating) else str(int(value))
+    """An integer, or a float as the shortest text that reads back to the same value of its own dtype."""
+    value = np.asarray(value)
+    return str(value.dtype.type(value)) if np.issubdtype(value.dtype, np.floating) else str(int(value))
 
 
 def swept_cell(value) -> str:

@@ -171,7 +171,7 @@ def test_run_folder_contents(full_run):
 
     champion = flax.serialization.msgpack_restore((run_dir / "best_champion.msgpack").read_bytes())
     assert champion["score"] == pytest.approx(summary["best_score"])
-    assert champion["score"] == max(float(r["champion_score"]) for r in rows)
+    assert champion["score"] == max(np.float32(r["champion_score"]) for r in rows)
     assert champion["actor"]["params"]["Dense_0"]["kernel"].shape == (4, 16)
     assert json.loads((run_dir / "summary.json").read_text())["best_member"] == summary["best_member"]
 
@@ -421,6 +421,14 @@ def test_evaluate_runs_the_saved_champion(full_run, tmp_path, capsys):
     assert evaluate.evaluate(run_dir, 3, seed=5)["returns"] != result["returns"]
     with pytest.raises(SystemExit, match="no best_champion.msgpack"):
         evaluate.load_champion(_copy_run(run_dir, tmp_path / "copy"))
+
+
+def test_metric_cells_read_back_to_the_same_float32():
+    values = np.random.default_rng(0).standard_normal(1000).astype(np.float32) * np.float32(1e4)
+    cells = [run_folder._cell(v) for v in values]
+    assert [np.float32(c) for c in cells] == list(values)
+    assert max(map(len, cells)) <= 15  # float32's shortest text, not float64's 17 digits
+    assert run_folder._cell(np.float32("nan")) == "nan" and run_folder._cell(np.int32(7)) == "7"
 
 
 def test_summary_keeps_each_members_last_tested_score():
