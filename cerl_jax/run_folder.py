@@ -18,6 +18,7 @@ import tensorboardX
 
 from cerl_jax import distribute
 
+
 class CheckpointError(RuntimeError):
     """No checkpoint of the run folder to resume can be restored."""
 
@@ -69,6 +70,12 @@ def _truncate_rows(path: pathlib.Path, rows: int):
         file.truncate(file.tell())
 
 
+def _header(path: pathlib.Path) -> list:
+    """The column names on a CSV file's first line (the rest of the file is not read)."""
+    with open(path, newline="") as file:
+        return file.readline().rstrip("\n").split(",")
+
+
 class MetricsLog:
     """metrics.csv (one row per member per generation), timing.csv (one row per generation: the run's
     wall-clock when its metrics reached the host) and TensorBoard scalars (x axis: generation)."""
@@ -108,7 +115,7 @@ class MetricsLog:
             self.header = ["member", "seed", *self.swept, *(name for name, _ in columns)]
             if self.file.tell() == 0:
                 self.csv.writerow(self.header)
-            elif self.path.read_text().split("\n", 1)[0].split(",") != self.header:
+            elif _header(self.path) != self.header:
                 raise RuntimeError(f"{self.path} has other columns than this run's metrics")
         generations = np.asarray(metrics.generation)
         for g in range(generations.shape[0]):
