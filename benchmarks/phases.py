@@ -102,7 +102,7 @@ def measure(task, config: CERLConfig, repeats: int = 3) -> dict:
     metrics = jax.device_get(whole(state)[1])
     stacked = jax.tree.map(lambda x: np.asarray(x)[None, None], metrics)  # (generations, members, ...)
     with tempfile.TemporaryDirectory() as folder:
-        log = MetricsLog(pathlib.Path(folder), [dict(seed=0)], 0, 0)
+        log = MetricsLog(pathlib.Path(folder), [dict(seed=0)], 0, [0])
         start = time.perf_counter()
         log.append(stacked, [0.0])
         log.sync()

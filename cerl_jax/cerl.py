@@ -180,8 +180,10 @@ def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_step
         bad_rows=bad_rows, slot_scores=slot_scores)
 
 
-def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, Metrics]:
-    """One generation of Algorithm 2, jit-compilable; `config` and `task` are static."""
+def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[CERLState, Metrics]:
+    """One generation of Algorithm 2, jit-compilable; `config` and `task` are static. With `hold` True (a traced
+    flag: a sweep member past its budget) no env steps and the state stays as it was; its metrics repeat the
+    generation number."""
     networks = task_networks(task, config)
     k, q, b, n_test = config.pop_size, config.num_learners, config.rollout_size, config.test_episodes
     key, k_roll, k_evo, k_train, k_alloc, k_test = jax.random.split(state.key, 6)
@@ -192,8 +194,9 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
     # Test episodes run every test_every generations; in the others their envs take no step.
     actors = _concat(pop, _take(learners.actor, state.allocation) if b else None)
     noise = jnp.concatenate([jnp.zeros(k), jnp.full(b, state.hparams.exploration_noise)])
-    testing = state.generation % config.test_every == 0
-    active = jnp.ones(k + b, bool)
+    going = jnp.logical_not(hold)
+    testing = (state.generation % config.test_every == 0) & going
+    active = jnp.full(k + b, going)
     if config.concurrent_test:
         tested = _tested_actors(state.champion, learners, config)
         n_tested = jax.tree.leaves(tested)[0].shape[0]
@@ -259,17 +262,20 @@ def generation(state: CERLState, config: CERLConfig, task) -> tuple[CERLState, M
         learner_rollout_return=(jax.ops.segment_sum(learn["slot_scores"], state.allocation, q) /
                                 jnp.maximum(jnp.bincount(state.allocation, length=q), 1)) if q else zeros_q,
         critic_loss=learn["info"].critic_loss, actor_loss=learn["info"].actor_loss,
-        nonfinite=jnp.stack([
+        nonfinite=going & jnp.stack([
             (learn["bad_rows"] > 0) & (not dropping),
             ~jnp.all(jnp.isfinite(episodes.returns)) & (not dropping),
             ~_all_finite((learn["info"].critic_loss, learn["info"].actor_loss)),
             ~_all_finite(pop), ~_all_finite(learners)]),
         dropped_transitions=learn["bad_rows"] if dropping else jnp.zeros((), jnp.int32))
     new_state = state.replace(
-        population=pop, portfolio=learners, buffer=buffer, allocation=new_allocation, key=key, generation=gen,
+        population=pop, portfolio=learners, buffer=None, allocation=new_allocation, key=key, generation=gen,
         env_steps=env_steps, update_debt=learn["update_debt"], champion=champion_actor, best_actor=best_actor,
         best_score=jnp.fmax(state.best_score, champion_score))  # a NaN test score never becomes the best
-    return new_state, metrics
+    # A held member took no step, so its buffer is unchanged; everything else goes back to the old state.
+    new_state = jax.tree.map(lambda n, o: jnp.where(going, n, o), new_state, state.replace(buffer=None))
+    new_state = new_state.replace(buffer=buffer)
+    return new_state, metrics.replace(generation=jnp.where(going, gen, state.generation))
 
 
 def run(state: CERLState, config: CERLConfig, task, num_generations: int):

@@ -69,9 +69,9 @@ def barrier(name: str):
         multihost_utils.sync_global_devices(name)
 
 
-def run_program(config: CERLConfig, task, num_generations: int, mesh: jax.sharding.Mesh):
+def run_program(config: CERLConfig, task, num_generations: int, mesh: jax.sharding.Mesh, budget: int | None = None):
     """A jitted `sweep.run` where each device advances its own members; no communication between devices."""
     spec = PartitionSpec(AXIS)
-    local = jax.shard_map(lambda s: sweep.run(s, config, task, num_generations), mesh=mesh,
+    local = jax.shard_map(lambda s: sweep.run(s, config, task, num_generations, budget), mesh=mesh,
                           in_specs=spec, out_specs=(spec, PartitionSpec(None, AXIS)), check_vma=False)
     return jax.jit(local, donate_argnums=0)

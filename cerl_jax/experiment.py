@@ -12,7 +12,6 @@ import pathlib
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import tqdm
 from jax.experimental.compilation_cache import compilation_cache as jax_cache
@@ -277,17 +276,17 @@ def _last_tested(scores, previous: list) -> list:
     return latest
 
 
-def _compile(config: CERLConfig, task, generations: int, states, mesh=None):
-    """The compiled, state-donating call of `generations` generations of every member, and its compile time;
-    with a mesh, each device advances its own block of members."""
-    key = (config, task, generations, jax.tree.structure(states),
+def _compile(config: CERLConfig, task, generations: int, budget: int, states, mesh=None):
+    """The compiled, state-donating call of `generations` generations of every member (each holding once it
+    has `budget` env steps), and its compile time; with a mesh, each device advances its own members."""
+    key = (config, task, generations, budget, jax.tree.structure(states),
            tuple((x.shape, x.dtype) for x in jax.tree.leaves(states)), mesh)
     if key not in _PROGRAMS:
         start = time.perf_counter()
         if mesh is None:
-            step = jax.jit(lambda s: sweep.run(s, config, task, generations), donate_argnums=0)
+            step = jax.jit(lambda s: sweep.run(s, config, task, generations, budget), donate_argnums=0)
         else:
-            step = distribute.run_program(config, task, generations, mesh)
+            step = distribute.run_program(config, task, generations, mesh, budget)
         _PROGRAMS[key] = step.lower(states).compile(), time.perf_counter() - start
     return _PROGRAMS[key]
 
@@ -340,14 +339,14 @@ def execute(plan: Plan) -> dict:
     states = _distinct_buffers(states)
     steps, generations = map(np.asarray, distribute.gather((states.env_steps, states.generation)))
     generation = saved_generation = int(np.max(generations))
-    log = MetricsLog(plan.run_dir, members, progress["rows"], generation, write=primary)
+    log = MetricsLog(plan.run_dir, members, progress["rows"], generations, write=primary)
     program, bar, compile_s, checkpoint_s = None, None, 0.0, 0.0
     loop_start, steps_start = time.perf_counter(), int(steps.sum())
     last_call = start
     try:
         while steps.min() < plan.total_steps:
             if program is None:
-                program, compile_s = _compile(config, task, plan.generations_per_call, states, mesh)
+                program, compile_s = _compile(config, task, plan.generations_per_call, plan.total_steps, states, mesh)
                 if primary:
                     print(f"compiled {plan.generations_per_call} generation(s) x {len(members)} member(s) "
                           f"in {compile_s:.1f}s", flush=True)

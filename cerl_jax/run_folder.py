@@ -78,12 +78,15 @@ def _header(path: pathlib.Path) -> list:
 
 class MetricsLog:
     """metrics.csv (one row per member per generation), timing.csv (one row per generation: the run's
-    wall-clock when its metrics reached the host) and TensorBoard scalars (x axis: generation)."""
+    wall-clock when its metrics reached the host) and TensorBoard scalars (x axis: generation). A member holding
+    at its budget repeats its generation number, and those repeats are not written."""
 
-    def __init__(self, run_dir: pathlib.Path, members: list, rows: int, generation: int, write: bool = True):
+    def __init__(self, run_dir: pathlib.Path, members: list, rows: int, generations, write: bool = True):
         self.path = run_dir / "metrics.csv"
         self.rows = rows
         self.members = members
+        self.logged = np.asarray(generations, np.int64).copy()  # each member's last written generation
+        generation = int(self.logged.max())
         self.swept = [name for name in members[0] if name != "seed"]
         self.write = write  # False: only count rows (a process other than the one writing the run folder)
         if not write:
@@ -91,7 +94,7 @@ class MetricsLog:
         _truncate_rows(self.path, rows)
         self.timing_path = run_dir / "timing.csv"
         if self.timing_path.exists():
-            _truncate_rows(self.timing_path, rows // len(members))
+            _truncate_rows(self.timing_path, generation)  # one row per generation of the slowest member
         self.timing = open(self.timing_path, "a", newline="")
         if self.timing.tell() == 0:
             self.timing.write("generation,elapsed_s\n")
@@ -107,8 +110,9 @@ class MetricsLog:
 
     def append(self, metrics, elapsed_s):
         """Writes host `metrics` shaped (generations, members, ...) and each generation's `elapsed_s`."""
+        generations = np.asarray(metrics.generation)
         if not self.write:
-            self.rows += np.asarray(metrics.generation).size
+            self.rows += int(self._new_rows(generations).sum())
             return
         columns = metric_columns(metrics)
         if self.header is None:
@@ -117,19 +121,29 @@ class MetricsLog:
                 self.csv.writerow(self.header)
             elif _header(self.path) != self.header:
                 raise RuntimeError(f"{self.path} has other columns than this run's metrics")
-        generations = np.asarray(metrics.generation)
+        last = int(self.logged.max())
+        new = self._new_rows(generations)
         for g in range(generations.shape[0]):
-            for m, member in enumerate(self.members):
+            for m in np.flatnonzero(new[g]):
+                member = self.members[m]
                 self.csv.writerow([m, member["seed"], *(swept_cell(member[n]) for n in self.swept),
                                    *(_cell(values[g, m]) for _, values in columns)])
                 for name, values in columns[1:]:
                     self.tensorboard.add_scalar(f"{name}/{self.labels[m]}", float(values[g, m]),
                                                 int(generations[g, m]))
-        for g, seconds in zip(generations[:, 0], elapsed_s):
-            self.timing.write(f"{int(g)},{float(seconds):.3f}\n")
-        self.rows += generations.size
+        for g, seconds in zip(generations.max(axis=1), elapsed_s):
+            if g > last:
+                self.timing.write(f"{int(g)},{float(seconds):.3f}\n")
+                last = g
+        self.rows += int(new.sum())
         self.file.flush()
         self.timing.flush()
+
+    def _new_rows(self, generations) -> np.ndarray:
+        """Which (generation, member) entries of `generations` advance their member; marks them logged."""
+        previous = np.maximum.accumulate(np.vstack([self.logged, generations]), axis=0)[:-1]
+        self.logged = np.maximum(self.logged, generations.max(axis=0))
+        return generations > previous
 
     def sync(self):
         """Makes the written rows durable (before a checkpoint records their count)."""

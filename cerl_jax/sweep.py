@@ -47,11 +47,16 @@ def init(config: CERLConfig, task, members: Sequence[Mapping]) -> cerl.CERLState
     return jax.jit(jax.vmap(lambda k, h, g: cerl.init(k, config, task, h, g)))(keys, stacked, gammas)
 
 
-def generation(states: cerl.CERLState, config: CERLConfig, task):
-    """One generation of every sweep member."""
-    return jax.vmap(lambda s: cerl.generation(s, config, task))(states)
+def generation(states: cerl.CERLState, config: CERLConfig, task, budget=None):
+    """One generation of every sweep member; with `budget`, members that have taken that many env steps hold."""
+    if budget is None:
+        return jax.vmap(lambda s: cerl.generation(s, config, task))(states)
+    return jax.vmap(lambda s: cerl.generation(s, config, task, hold=s.env_steps >= budget))(states)
 
 
-def run(states: cerl.CERLState, config: CERLConfig, task, num_generations: int):
-    """`num_generations` generations of every member in one program; metrics shaped (generations, members, ...)."""
-    return jax.lax.scan(lambda s, _: generation(s, config, task), states, None, length=num_generations)
+def run(states: cerl.CERLState, config: CERLConfig, task, num_generations: int, budget=None):
+    """`num_generations` generations of every member in one program; metrics shaped (generations, members, ...).
+
+    With `budget` (env steps, may be traced) a member stops where it reaches it: the members step in lockstep,
+    and one that got there first holds its state while the others catch up."""
+    return jax.lax.scan(lambda s, _: generation(s, config, task, budget), states, None, length=num_generations)

@@ -164,6 +164,28 @@ def test_sweep_of_two_seeds_equals_separate_runs():
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
+def test_sweep_members_hold_once_they_reach_the_budget():
+    members = sweep.grid(CONFIG, seeds=[3, 4])
+    states = sweep.init(CONFIG, TASK, members)
+    states = states.replace(env_steps=jnp.array([0, 200], jnp.int32))  # member 1 starts near the budget
+    run = jax.jit(lambda s, budget: sweep.run(s, CONFIG, TASK, 4, budget))
+    free, free_metrics = run(states, 10 ** 6)
+    steps = np.asarray(free_metrics.env_steps)
+    budget = int(steps[0, 1])  # member 1 reaches it in its first generation, member 0 in its fourth
+    assert steps[2, 0] < budget <= steps[3, 0]
+    held, metrics = run(states, budget)
+    assert list(np.asarray(metrics.generation[:, 1])) == [1, 1, 1, 1]  # a held member repeats its generation
+    assert list(np.asarray(metrics.generation[:, 0])) == [1, 2, 3, 4]
+    np.testing.assert_array_equal(metrics.env_steps[:, 1], budget)
+    assert not np.any(metrics.generation_steps[1:, 1]) and not np.any(metrics.updates[1:, 1])
+    assert np.all(np.isnan(metrics.champion_score[1:, 1])) and not np.any(metrics.nonfinite)
+    # Member 1 is as after its one generation, buffer included; member 0 as in the run without a budget.
+    alone = step_fn(CONFIG)(jax.tree.map(lambda x: x[1], states))[0]
+    for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(jax.tree.map(lambda x: x[1], held))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    assert leaves_equal(jax.tree.map(lambda x: x[0], held), jax.tree.map(lambda x: x[0], free))
+
+
 def test_sweep_rejects_shape_changing_or_invalid_values():
     with pytest.raises(ValueError, match="pop_size"):
         sweep.grid(CONFIG, [0], {"pop_size": [4, 6]})

@@ -19,7 +19,7 @@ from cerl_jax import experiment, flags, run_folder
 from cerl_jax.config import CERLConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-BUDGET = 1200
+BUDGET = 1150  # the members reach it in different generations: the first to get there hold
 TINY = ["--task", "point", "--max_episode_steps", "25", "--hidden_sizes", "16", "--pop_size", "4",
         "--gammas", "0.9,0.99", "--batch_size", "16", "--buffer_capacity", "2000", "--test_episodes", "2",
         "--rollout_size", "2", "--learning_starts_batches", "2", "--seeds", "1,2", "--sweep", "ucb_c=0,5",
@@ -155,19 +155,21 @@ def test_run_folder_contents(full_run):
                                                                                         BUDGET)
     rows = read_rows(run_dir)
     generations = max(int(r["generation"]) for r in rows)
-    assert len(rows) == 4 * generations
     assert {"learner_value_0", "learner_value_1", "critic_loss_1", "champion_score"} <= set(rows[0])
+    own = []  # each member's generations: it stops at the first generation that reaches the budget
     for member in range(4):
         mine = [r for r in rows if int(r["member"]) == member]
         steps = [int(r["env_steps"]) for r in mine]
-        assert [int(r["generation"]) for r in mine] == list(range(1, generations + 1))
+        own.append(len(mine))
+        assert [int(r["generation"]) for r in mine] == list(range(1, len(mine) + 1))
         assert steps == sorted(steps) and steps[-1] == summary["members"][member]["env_steps"]
-    final = [int(r["env_steps"]) for r in rows[-4:]]
-    before = [int(r["env_steps"]) for r in rows[-8:-4]]
-    assert min(final) >= BUDGET > min(before)  # stops at the first generation that reaches the budget
+        assert steps[-1] >= BUDGET > steps[-2]
+        assert summary["members"][member]["generations"] == len(mine)
+    assert len(set(own)) > 1 and max(own) == generations and len(rows) == sum(own)
 
     events = scalar_events(run_dir / "tb")
-    assert {(f"champion_score/m3_seed2_ucb_c5.0", g) for g in range(1, generations + 1)} <= events
+    assert {(f"champion_score/m3_seed2_ucb_c5.0", g) for g in range(1, own[3] + 1)} <= events
+    assert not {(f"champion_score/m3_seed2_ucb_c5.0", g) for g in range(own[3] + 1, generations + 1)} & events
 
     champion = flax.serialization.msgpack_restore((run_dir / "best_champion.msgpack").read_bytes())
     assert champion["score"] == pytest.approx(summary["best_score"])
@@ -214,7 +216,9 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch
         summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET), "--compilation_cache", str(cache)])
     finally:
         experiment.use_compilation_cache("off")
-    assert (run_dir / "metrics.csv").read_text() == (full_dir / "metrics.csv").read_text()
+    # Members that held at the first budget carry on from where they were: the same rows, in another order.
+    by_member = lambda path: sorted(path.read_text().splitlines(), key=lambda line: line.split(",")[:1])
+    assert by_member(run_dir / "metrics.csv") == by_member(full_dir / "metrics.csv")
     assert json.loads((run_dir / "config.json").read_text())["total_steps"] == BUDGET
     current = json.loads(json.dumps(experiment.code_record()))
     assert json.loads((run_dir / "config.json").read_text())["code"] == [older, current]  # every version that ran it
@@ -496,8 +500,8 @@ def test_several_processes_give_the_single_device_results(full_run, tmp_path):
     assert "best member" in outputs[0][0] and "best member" not in outputs[1][0]  # process 0 alone reports
     assert_same_rows(run_dir, full_run[0])
     assert json.loads((run_dir / "config.json").read_text())["devices"] == 4
-    assert run_folder.latest_checkpoint(run_dir) == json.loads((run_dir / "summary.json").read_text())[
-        "members"][0]["generations"]
+    members = json.loads((run_dir / "summary.json").read_text())["members"]
+    assert run_folder.latest_checkpoint(run_dir) == max(m["generations"] for m in members)
 
 
 def test_devices_must_divide_the_sweep(tmp_path, capsys, no_execute):
