@@ -25,10 +25,30 @@ def _as_floats(values) -> tuple:
     return tuple(float(str(np.float32(x))) for x in values)
 
 
+class _ClipKeywords:
+    """jax.numpy, whose `clip` also takes the `a_min`/`a_max` keywords that jax has since removed."""
+
+    def __getattr__(self, name):
+        return getattr(jnp, name)
+
+    @staticmethod
+    def clip(x, a_min=None, a_max=None, **bounds):
+        return jnp.clip(x, bounds.pop("min", a_min), bounds.pop("max", a_max), **bounds)
+
+
+def _brax_fluid_compatible():
+    """brax 0.14's fluid drag (Swimmer's viscosity) still calls jnp.clip(a_min=...); lets it run on this jax."""
+    from brax import fluid
+
+    if not isinstance(fluid.jp, _ClipKeywords):
+        fluid.jp = _ClipKeywords()
+
+
 def make_brax_task(name: str, backend: str, max_episode_steps: int) -> Task:
     """Builds brax env `name` on `backend` (slow: seconds) with bounds read from its actuators."""
     from brax import envs as brax_envs
 
+    _brax_fluid_compatible()
     env = brax_envs.get_environment(name, backend=backend)
     low, high = np.asarray(env.sys.actuator.ctrl_range, dtype=np.float32).T
     if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):

@@ -1,4 +1,4 @@
-"""Behaviour of `envs`: argument checks, the `point` task, and one real brax task (hopper on mjx)."""
+"""Behaviour of `envs`: argument checks, the `point` task, and real brax tasks (hopper on mjx, swimmer)."""
 import time
 
 import jax
@@ -156,3 +156,20 @@ def test_hopper_vmapped_rollout_is_finite_and_falls(hopper):
     assert np.all(np.isfinite(np.asarray(obs))) and np.all(np.isfinite(np.asarray(reward)))
     assert set(np.unique(np.asarray(done))) <= {0.0, 1.0}
     assert np.all(np.asarray(done).max(axis=0) == 1.0)  # a passive hopper falls over
+
+
+def test_swimmer_in_its_viscous_fluid_coasts_to_rest():
+    """Swimmer is brax's one fluid task (generalized backend): pushed, then left alone, it slows down."""
+    swimmer = envs.make("swimmer")
+    assert (swimmer.backend, swimmer.obs_size, swimmer.action_size) == ("generalized", 8, 2)
+
+    def speeds(key):
+        def body(state, push):
+            state = swimmer.step(state, jnp.full((swimmer.action_size,), push, jnp.float32))
+            return state, jnp.linalg.norm(state.obs[3:])  # the obs ends with the 5 velocities
+
+        return jax.lax.scan(body, swimmer.reset(key), jnp.array([1.0] * 20 + [0.0] * 40))[1]
+
+    speed = np.asarray(jax.jit(speeds)(jax.random.PRNGKey(0)))
+    assert np.all(np.isfinite(speed))
+    assert speed[-1] < 0.5 * speed[19]
