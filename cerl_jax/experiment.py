@@ -44,7 +44,7 @@ def check_finite(metrics, members: list, last_checkpoint):
     raise NonFiniteError(
         f"non-finite values in {', '.join(sources)} at generation {int(metrics.generation[g, m])} of member {m} "
         f"(seed {members[m]['seed']}); the last good checkpoint is generation {last_checkpoint}. "
-        "If MJX produced them, --drop_nonfinite_transitions true leaves such transitions out instead.")
+        "If the physics produced them, --drop_nonfinite_transitions true leaves such transitions out instead.")
 
 
 # ---------------------------------------------------------------- plan
@@ -161,7 +161,7 @@ def prepare(args) -> Plan:
     if backend not in valid_backends:
         raise UsageError(f"backend {backend!r} is not valid for task {task!r}; valid: {', '.join(valid_backends)}")
     # A new run starts from the paper's values, leaving out MJX's odd NaN step (Humanoid: within 150k steps).
-    base_config = saved_config if resume else CERLConfig(drop_nonfinite_transitions=backend == "mjx")
+    base_config = saved_config if resume else CERLConfig(drop_nonfinite_transitions=backend != "jax")
     algo = setting("algo", "cerl")
     gamma = setting("baseline_gamma", None)
     td3_episodes = setting("td3_episodes", 1)

@@ -84,7 +84,7 @@ def add_config_flags(parser: argparse.ArgumentParser) -> argparse.ArgumentParser
     for field in dataclasses.fields(CERLConfig):
         default = f"default: {_show(getattr(defaults, field.name))}"
         if field.name == "drop_nonfinite_transitions":
-            default = "default: true on the mjx backend, whose physics turns NaN now and then; false elsewhere"
+            default = "default: true on brax's physics backends, which turn NaN now and then; false on point"
         group.add_argument(f"--{field.name}", type=_flag_type(hints[field.name]), default=None,
                            metavar=field.name.upper(), help=default)
     return parser

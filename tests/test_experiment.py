@@ -114,13 +114,15 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     plan = experiment.prepare(parser.parse_args(["--algo", "td3", "--td3_episodes", "10",
                                                  "--run_dir", str(tmp_path / "c10")]))
     assert (plan.config.rollout_size, plan.record()["td3_episodes"]) == (10, 10)
-    # Non-finite MJX steps are left out by default on mjx, kept (and stop the run) elsewhere; a flag wins.
+    # Non-finite physics steps are left out by default on brax's backends, kept (and stop the run) on point.
     assert plan.config.drop_nonfinite_transitions
     plan = experiment.prepare(parser.parse_args(["--drop_nonfinite_transitions", "false",
                                                  "--run_dir", str(tmp_path / "d")]))
     assert not plan.config.drop_nonfinite_transitions
     plan = experiment.prepare(flags.parser_for("point", 100).parse_args(["--run_dir", str(tmp_path / "e")]))
     assert not plan.config.drop_nonfinite_transitions
+    swimmer = flags.parser_for("swimmer", 100).parse_args(["--run_dir", str(tmp_path / "f")])
+    assert experiment.prepare(swimmer).config.drop_nonfinite_transitions  # the generalized backend
     assert not any(tmp_path.iterdir())  # preparing creates nothing
 
 
