@@ -129,8 +129,9 @@ class MetricsLog:
                 self.csv.writerow([m, member["seed"], *(swept_cell(member[n]) for n in self.swept),
                                    *(_cell(values[g, m]) for _, values in columns)])
                 for name, values in columns[1:]:
-                    self.tensorboard.add_scalar(f"{name}/{self.labels[m]}", float(values[g, m]),
-                                                int(generations[g, m]))
+                    if np.isfinite(values[g, m]):  # untested generations' NaN scores are left out
+                        self.tensorboard.add_scalar(f"{name}/{self.labels[m]}", float(values[g, m]),
+                                                    int(generations[g, m]))
         for g, seconds in zip(generations.max(axis=1), elapsed_s):
             if g > last:
                 self.timing.write(f"{int(g)},{float(seconds):.3f}\n")

@@ -437,6 +437,26 @@ def test_metric_cells_read_back_to_the_same_float32():
     assert run_folder._cell(np.float32("nan")) == "nan" and run_folder._cell(np.int32(7)) == "7"
 
 
+def test_metrics_log_leaves_out_a_held_members_repeats_and_nan_scalars(tmp_path):
+    @dataclasses.dataclass
+    class Metrics:
+        generation: np.ndarray
+        champion_score: np.ndarray
+
+    log = run_folder.MetricsLog(tmp_path, [dict(seed=1), dict(seed=2)], 0, [0, 0])
+    # Member 1 reaches its budget in generation 1 and then holds, repeating it; member 0 goes on.
+    log.append(Metrics(np.array([[1, 1], [2, 1], [3, 1]]), np.array([[0.5, np.nan], [1.5, 7.0], [2.5, 7.0]])),
+               [1.0, 2.0, 3.0])
+    log.sync()
+    log.close()
+    rows = read_rows(tmp_path)
+    assert [(r["member"], r["generation"], r["champion_score"]) for r in rows] == [
+        ("0", "1", "0.5"), ("1", "1", "nan"), ("0", "2", "1.5"), ("0", "3", "2.5")]
+    assert log.rows == 4
+    assert (tmp_path / "timing.csv").read_text() == "generation,elapsed_s\n1,1.000\n2,2.000\n3,3.000\n"
+    assert scalar_events(tmp_path / "tb") == {("champion_score/m0_seed1", g) for g in (1, 2, 3)}
+
+
 def test_summary_keeps_each_members_last_tested_score():
     scores = np.array([[1.0, np.nan], [np.nan, np.nan], [3.0, np.nan]])
     assert experiment._last_tested(scores, [None, 7.0]) == [3.0, 7.0]
