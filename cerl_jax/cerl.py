@@ -252,7 +252,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     dropping = config.drop_nonfinite_transitions
     nan = jnp.float32(jnp.nan)
     metrics = Metrics(
-        generation=gen, env_steps=env_steps, generation_steps=generation_steps, champion_score=champion_score,
+        generation=jnp.where(going, gen, state.generation), env_steps=env_steps, generation_steps=generation_steps, champion_score=champion_score,
         champion_steps=tested_at, pop_max=jnp.max(fitness) if k else nan, pop_mean=jnp.mean(fitness) if k else nan,
         fitness=fitness, buffer_size=buffer.size if q else jnp.zeros((), jnp.int32), updates=learn["updates"],
         learner_value=learners.value if q else zeros_q,
@@ -275,7 +275,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     # A held member took no step, so its buffer is unchanged; everything else goes back to the old state.
     new_state = jax.tree.map(lambda n, o: jnp.where(going, n, o), new_state, state.replace(buffer=None))
     new_state = new_state.replace(buffer=buffer)
-    return new_state, metrics.replace(generation=jnp.where(going, gen, state.generation))
+    return new_state, metrics
 
 
 def run(state: CERLState, config: CERLConfig, task, num_generations: int):

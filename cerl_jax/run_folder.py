@@ -142,7 +142,7 @@ class MetricsLog:
 
     def _new_rows(self, generations) -> np.ndarray:
         """Which (generation, member) entries of `generations` advance their member; marks them logged."""
-        previous = np.maximum.accumulate(np.vstack([self.logged, generations]), axis=0)[:-1]
+        previous = np.vstack([self.logged, generations[:-1]])  # a member's generation never decreases
         self.logged = np.maximum(self.logged, generations.max(axis=0))
         return generations > previous
 

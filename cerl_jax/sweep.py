@@ -49,9 +49,8 @@ def init(config: CERLConfig, task, members: Sequence[Mapping]) -> cerl.CERLState
 
 def generation(states: cerl.CERLState, config: CERLConfig, task, budget=None):
     """One generation of every sweep member; with `budget`, members that have taken that many env steps hold."""
-    if budget is None:
-        return jax.vmap(lambda s: cerl.generation(s, config, task))(states)
-    return jax.vmap(lambda s: cerl.generation(s, config, task, hold=s.env_steps >= budget))(states)
+    held = (lambda s: False) if budget is None else (lambda s: s.env_steps >= budget)
+    return jax.vmap(lambda s: cerl.generation(s, config, task, hold=held(s)))(states)
 
 
 def run(states: cerl.CERLState, config: CERLConfig, task, num_generations: int, budget=None):
