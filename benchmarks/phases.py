@@ -61,7 +61,19 @@ def full_buffer(config: CERLConfig, task, key):
     return replay.ReplayBuffer(data, jnp.zeros((), jnp.int32), jnp.asarray(n, jnp.int32))
 
 
-def measure(task, config: CERLConfig, repeats: int = 3) -> dict:
+def on_side_stream(train):
+    """`portfolio.train` issued on a second GPU stream (`compute_on`), so that XLA may run the updates beside the
+    rollout loop; needs XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true, and does nothing on a CPU."""
+    from jax.experimental.compute_on import compute_on
+
+    def wrapped(*args):
+        with compute_on("gpu_stream:1"):
+            return jax.jit(train, static_argnums=(4, 5))(*args)
+
+    return wrapped
+
+
+def measure(task, config: CERLConfig, repeats: int = 3, generation_only: bool = False) -> dict:
     """Seconds of each phase of one generation in which every episode runs `max_episode_steps` steps."""
     task = never_ending(task)
     nets = cerl.task_networks(task, config)
@@ -74,6 +86,10 @@ def measure(task, config: CERLConfig, repeats: int = 3) -> dict:
                                                                                        k + b + tested))
     noise = jnp.concatenate([jnp.zeros(k), jnp.full(b, config.exploration_noise), jnp.zeros(tested)])
     times, steps = {}, (k + b) * limit
+    if generation_only:
+        _generations(state, config, task, repeats, times)
+        return dict(task=task.name, backend=task.backend, device=jax.devices()[0].device_kind, env_steps=steps,
+                    updates=int(steps * config.updates_per_step), phases=_rounded(times))
 
     def episodes(acts, nse):
         return rollout.run_episodes(task, nets, acts, jax.random.PRNGKey(3), nse, collect=k + b, max_steps=limit)
@@ -97,8 +113,8 @@ def measure(task, config: CERLConfig, repeats: int = 3) -> dict:
     fitness = jnp.arange(k, dtype=jnp.float32)
     evolve = jax.jit(lambda key, pop: (champion.select(pop, fitness), population.evolve(key, pop, fitness, config)))
     times["selection and evolution"] = seconds(evolve, jax.random.PRNGKey(5), state.population, repeats=repeats)
+    state = _generations(state, config, task, repeats, times)
     whole = jax.jit(lambda s: cerl.generation(s, config, task), donate_argnums=0)
-    times["whole generation"], state = seconds_chained(whole, state, repeats=repeats)
     metrics = jax.device_get(whole(state)[1])
     stacked = jax.tree.map(lambda x: np.asarray(x)[None, None], metrics)  # (generations, members, ...)
     with tempfile.TemporaryDirectory() as folder:
@@ -110,7 +126,25 @@ def measure(task, config: CERLConfig, repeats: int = 3) -> dict:
         log.close()
     return dict(task=task.name, backend=task.backend, device=jax.devices()[0].device_kind, env_steps=steps,
                 updates=cycles * config.policy_delay, envs=dict(training=k + b, tested=tested),
-                loop_steps=limit, phases={n: dict(first_s=round(f, 3), s=round(s, 4)) for n, (f, s) in times.items()})
+                loop_steps=limit, phases=_rounded(times))
+
+
+def _rounded(times: dict) -> dict:
+    return {n: dict(first_s=round(f, 3), s=round(s, 4)) for n, (f, s) in times.items()}
+
+
+def _generations(state, config: CERLConfig, task, repeats: int, times: dict):
+    """Time the whole generation in each update order (the updates owed are set to a full generation's)."""
+    steps = (config.pop_size + config.rollout_size) * cerl.episode_limit(config, task)
+    for order in ("after_rollouts", "during_rollouts"):
+        cfg = config.replace(update_order=order)
+        whole = jax.jit(lambda s: cerl.generation(s, cfg, task), donate_argnums=0)
+        # A late generation of either order runs the same number of updates: one per env step.
+        owed = 0.0 if order == "after_rollouts" else float(steps * config.updates_per_step)
+        timed, state = seconds_chained(lambda s: whole(s.replace(update_debt=jnp.float32(owed))), state,
+                                       repeats=repeats)
+        times["whole generation" + ("" if order == "after_rollouts" else ", learning during the rollouts")] = timed
+    return state
 
 
 def table(result: dict) -> str:
@@ -129,12 +163,16 @@ def main():
     p.add_argument("--backend", default=None)
     p.add_argument("--small", action="store_true", help="tiny networks and buffer (a CPU check of the script)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--side_stream", action="store_true",
+                   help="only the whole generations, the updates issued on a second GPU stream")
     a = p.parse_args()
+    if a.side_stream:
+        portfolio.train = on_side_stream(portfolio.train)
     config = CERLConfig()
     if a.small:
         config = config.replace(hidden_sizes=(16, 16), buffer_capacity=20_000, max_episode_steps=50)
     task = envs.make(a.task, a.backend, config.max_episode_steps)
-    result = measure(task, config, a.repeats)
+    result = measure(task, config, a.repeats, generation_only=a.side_stream)
     print(table(result))
     print(json.dumps(result))
 

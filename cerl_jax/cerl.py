@@ -148,12 +148,18 @@ def _split_test_scores(scores, config: CERLConfig):
     return jnp.max(scores), scores
 
 
+def _owed_cycles(owed, config: CERLConfig):
+    """TD3 cycles (policy_delay updates each) that the owed updates pay for."""
+    return jnp.floor(owed / config.policy_delay).astype(jnp.int32)
+
+
 def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_steps, keys, config: CERLConfig,
-                    networks: Networks):
-    """Algorithm 2's learner part: values and counts, the shared buffer, the updates, the next allocation."""
+                    networks: Networks, trained=None):
+    """Algorithm 2's learner part: values and counts, the shared buffer, the updates, the next allocation.
+    `trained` (update_order="during_rollouts"): the learners and update info already trained on the old buffer."""
     k, b = config.pop_size, config.rollout_size
     train_key, alloc_key = keys
-    learners = state.portfolio
+    learners = state.portfolio if trained is None else trained[0]
     slot_scores = episodes.returns[k:k + b]
     if config.drop_nonfinite_transitions:  # a non-finite return leaves the learner's value unchanged
         slot_scores = jnp.where(jnp.isfinite(slot_scores), slot_scores, learners.value[state.allocation])
@@ -169,15 +175,21 @@ def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_step
     buffer = replay.add(state.buffer, transitions, valid)
     # As many updates per learner as env steps were taken, once the buffer holds enough batches.
     ready = buffer.size > config.min_buffer_size
-    owed = jnp.where(ready, state.update_debt + generation_steps * config.updates_per_step, 0.0)
-    cycles = jnp.floor(owed / config.policy_delay).astype(jnp.int32)
-    learners, info = portfolio.train(learners, buffer, train_key, cycles, networks, config)
+    if trained is None:
+        owed = jnp.where(ready, state.update_debt + generation_steps * config.updates_per_step, 0.0)
+        cycles = _owed_cycles(owed, config)
+        learners, info = portfolio.train(learners, buffer, train_key, cycles, networks, config)
+        debt = owed - cycles * config.policy_delay
+    else:  # this generation's steps are owed to the next one
+        info, cycles = trained[1:]
+        debt = jnp.where(ready, state.update_debt - cycles * config.policy_delay
+                         + generation_steps * config.updates_per_step, 0.0)
     # Recompute the allocation by UCB for the next generation.
     new_allocation = allocation.sample_allocation(alloc_key, learners.value, learners.count, state.hparams.ucb_c, b,
                                                   config.value_normalisation)
     return learners, buffer, new_allocation, dict(
-        info=info, updates=cycles * config.policy_delay, update_debt=owed - cycles * config.policy_delay,
-        bad_rows=bad_rows, slot_scores=slot_scores)
+        info=info, updates=cycles * config.policy_delay, update_debt=debt, bad_rows=bad_rows,
+        slot_scores=slot_scores)
 
 
 def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[CERLState, Metrics]:
@@ -188,6 +200,13 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     k, q, b, n_test = config.pop_size, config.num_learners, config.rollout_size, config.test_episodes
     key, k_roll, k_evo, k_train, k_alloc, k_test = jax.random.split(state.key, 6)
     learners, pop, buffer = state.portfolio, state.population, state.buffer
+
+    # update_order="during_rollouts": the learners train on the buffer as it was, for the updates owed, while
+    # the rollouts (independent of it: they use the learners' actors as they were) run.
+    trained = None
+    if q and config.update_order == "during_rollouts":
+        cycles = jnp.where(hold, 0, _owed_cycles(state.update_debt, config))
+        trained = (*portfolio.train(learners, buffer, k_train, cycles, networks, config), cycles)
 
     # Evaluate the population (no noise) and run the b learner rollouts (noise sigma) together in one batch;
     # with concurrent_test the last champion and the learners' test episodes step in the same batch.
@@ -224,7 +243,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     new_allocation = state.allocation
     if q:
         learners, buffer, new_allocation, learn = _portfolio_step(state, episodes, generation_steps,
-                                                                  (k_train, k_alloc), config, networks)
+                                                                  (k_train, k_alloc), config, networks, trained)
 
     gen = state.generation + 1
     env_steps = state.env_steps + generation_steps

@@ -8,6 +8,7 @@ from typing import Tuple
 MUTATION_RULES = ("relative", "literal")
 ACTION_SQUASHES = ("tanh", "sigmoid")
 VALUE_NORMALISATIONS = ("minmax", "sum")
+UPDATE_ORDERS = ("after_rollouts", "during_rollouts")
 
 
 def _fail(field: str, value, allowed: str):
@@ -48,6 +49,10 @@ class CERLConfig:
     action_squash: str = "tanh"
     updates_per_step: float = 1.0  # learner updates per env step of the generation
     learning_starts_batches: int = 10  # no updates until the buffer holds more than this many batches
+    # "after_rollouts": Algorithm 2, the learners train after the generation's rollouts, for its env steps, on a
+    # buffer that holds them; "during_rollouts": the original code, they train while the rollouts run, on the
+    # buffer as it was before them, for the env steps of the generations before.
+    update_order: str = "after_rollouts"
 
     # Shared replay buffer.
     buffer_capacity: int = 1_000_000
@@ -150,6 +155,8 @@ class CERLConfig:
             _fail("action_squash", self.action_squash, f"must be one of {ACTION_SQUASHES}")
         if self.value_normalisation not in VALUE_NORMALISATIONS:
             _fail("value_normalisation", self.value_normalisation, f"must be one of {VALUE_NORMALISATIONS}")
+        if self.update_order not in UPDATE_ORDERS:
+            _fail("update_order", self.update_order, f"must be one of {UPDATE_ORDERS}")
         number("updates_per_step", 0.0, allowed="must be >= 0")
         integer("learning_starts_batches", 0, "must be an integer >= 0")
         integer("buffer_capacity", 1, "must be an integer >= 1")

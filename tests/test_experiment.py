@@ -128,6 +128,7 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
 
 @pytest.mark.parametrize("argv, named", [
     (["--mut_prob", "2"], "mut_prob"),
+    (["--update_order", "before_rollouts"], "update_order"),
     (["--bootstrap_truncation", "maybe"], "--bootstrap_truncation"),
     (["--pop_size", "4", "--gammas", "0.9,0.99,0.999,0.9999"], "pop_size"),
     (["--sweep", "tau=0.1,0.2"], "tau"),
