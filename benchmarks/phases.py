@@ -138,12 +138,20 @@ def _generations(state, config: CERLConfig, task, repeats: int, times: dict):
     steps = (config.pop_size + config.rollout_size) * cerl.episode_limit(config, task)
     for order in ("after_rollouts", "during_rollouts"):
         cfg = config.replace(update_order=order)
-        whole = jax.jit(lambda s: cerl.generation(s, cfg, task), donate_argnums=0)
         # A late generation of either order runs the same number of updates: one per env step.
         owed = 0.0 if order == "after_rollouts" else float(steps * config.updates_per_step)
-        timed, state = seconds_chained(lambda s: whole(s.replace(update_debt=jnp.float32(owed))), state,
-                                       repeats=repeats)
-        times["whole generation" + ("" if order == "after_rollouts" else ", learning during the rollouts")] = timed
+        state = state.replace(update_debt=jnp.float32(owed))
+        start = time.perf_counter()
+        whole = jax.jit(lambda s: cerl.generation(s, cfg, task), donate_argnums=0).lower(state).compile()
+        compile_s = time.perf_counter() - start
+        # Async calls XLA made of work on another stream (call-start instructions of the optimised program).
+        async_calls = whole.as_text().count("call-start(")
+        (first, best), state = seconds_chained(lambda s: whole(s.replace(update_debt=jnp.float32(owed))), state,
+                                               repeats=repeats)
+        name = "whole generation" + ("" if order == "after_rollouts" else ", learning during the rollouts")
+        times[name] = (first + compile_s, best)
+        if async_calls:
+            print(f"{name}: {async_calls} async call(s) on another stream", flush=True)
     return state
 
 
