@@ -63,23 +63,26 @@ def test_updates_follow_env_steps_once_the_buffer_is_ready(trajectory):
 
 def test_learning_during_rollouts_trains_on_the_buffer_before_them_for_the_steps_owed(trajectory):
     """update_order="during_rollouts" (the original code): the updates of generation g use the buffer as it was
-    before g's rollouts, and as many updates as the env steps of the generations before g."""
+    before g's rollouts, and as many updates as the env steps of the generations before g; a held member owes
+    updates but runs none."""
     from cerl_jax import portfolio
     from cerl_jax.cerl import task_networks
     states, metrics = trajectory
     config = CONFIG.replace(update_order="during_rollouts")
+    step = jax.jit(lambda s, hold: cerl.generation(s, config, TASK, hold))
+    train = jax.jit(lambda learners, buffer, key, n: portfolio.train(learners, buffer, key, n,
+                                                                     task_networks(TASK, config), config)[0])
     state, owed = cerl.init(jax.random.PRNGKey(0), config, TASK), 0.0
     for g in range(5):
         before = state
-        state, m = step_fn(config)(state)
+        state, m = step(state, False)
         cycles = int(owed // config.policy_delay)
         assert int(m.updates) == cycles * config.policy_delay
         owed = owed - cycles * config.policy_delay + int(m.generation_steps) if int(m.buffer_size) > \
             config.min_buffer_size else 0.0
         np.testing.assert_allclose(float(state.update_debt), owed)
         # The learners equal a train on the old buffer with the generation's train key.
-        key = jax.random.split(before.key, 6)[3]
-        trained, _ = portfolio.train(before.portfolio, before.buffer, key, cycles, task_networks(TASK, config), config)
+        trained = train(before.portfolio, before.buffer, jax.random.split(before.key, 6)[3], cycles)
         for field in ("actor", "critic", "target_actor", "target_critic", "steps"):
             for a, b in zip(jax.tree.leaves(getattr(trained, field)), jax.tree.leaves(getattr(state.portfolio, field))):
                 np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
@@ -87,6 +90,9 @@ def test_learning_during_rollouts_trains_on_the_buffer_before_them_for_the_steps
             for name in ("fitness", "learner_value", "buffer_size", "env_steps"):
                 np.testing.assert_array_equal(getattr(m, name), getattr(metrics[0], name))
     assert sum(int(m.updates) for m in metrics) > 0 and int(state.portfolio.steps[0]) > 0
+    assert owed >= config.policy_delay
+    held, m = step(state, True)
+    assert int(m.updates) == 0 and leaves_equal(held, state)
 
 
 def test_elites_survive_unchanged(trajectory):
@@ -192,13 +198,11 @@ def test_sweep_of_two_seeds_equals_separate_runs():
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("order", ["after_rollouts", "during_rollouts"])
-def test_sweep_members_hold_once_they_reach_the_budget(order):
-    config = CONFIG.replace(update_order=order)
-    members = sweep.grid(config, seeds=[3, 4])
-    states = sweep.init(config, TASK, members)
+def test_sweep_members_hold_once_they_reach_the_budget():
+    members = sweep.grid(CONFIG, seeds=[3, 4])
+    states = sweep.init(CONFIG, TASK, members)
     states = states.replace(env_steps=jnp.array([0, 200], jnp.int32))  # member 1 starts near the budget
-    run = jax.jit(lambda s, budget: sweep.run(s, config, TASK, 4, budget))
+    run = jax.jit(lambda s, budget: sweep.run(s, CONFIG, TASK, 4, budget))
     free, free_metrics = run(states, 10 ** 6)
     steps = np.asarray(free_metrics.env_steps)
     budget = int(steps[0, 1])  # member 1 reaches it in its first generation, member 0 in its fourth
@@ -210,7 +214,7 @@ def test_sweep_members_hold_once_they_reach_the_budget(order):
     assert not np.any(metrics.generation_steps[1:, 1]) and not np.any(metrics.updates[1:, 1])
     assert np.all(np.isnan(metrics.champion_score[1:, 1])) and not np.any(metrics.nonfinite)
     # Member 1 is as after its one generation, buffer included; member 0 as in the run without a budget.
-    alone = step_fn(config)(jax.tree.map(lambda x: x[1], states))[0]
+    alone = step_fn(CONFIG)(jax.tree.map(lambda x: x[1], states))[0]
     for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(jax.tree.map(lambda x: x[1], held))):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
     assert leaves_equal(jax.tree.map(lambda x: x[0], held), jax.tree.map(lambda x: x[0], free))
