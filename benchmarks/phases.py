@@ -171,6 +171,7 @@ def main():
     p.add_argument("--backend", default=None)
     p.add_argument("--small", action="store_true", help="tiny networks and buffer (a CPU check of the script)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--max_episode_steps", type=int, default=None, help="a shorter episode limit (default: 1000)")
     p.add_argument("--side_stream", action="store_true",
                    help="only the whole generations, the updates issued on a second GPU stream")
     a = p.parse_args()
@@ -179,6 +180,8 @@ def main():
     config = CERLConfig()
     if a.small:
         config = config.replace(hidden_sizes=(16, 16), buffer_capacity=20_000, max_episode_steps=50)
+    if a.max_episode_steps:
+        config = config.replace(max_episode_steps=a.max_episode_steps)
     task = envs.make(a.task, a.backend, config.max_episode_steps)
     result = measure(task, config, a.repeats, generation_only=a.side_stream)
     print(table(result))
