@@ -67,7 +67,7 @@ def test_learning_during_rollouts_trains_on_the_buffer_before_them_for_the_steps
     updates but runs none."""
     from cerl_jax import portfolio
     from cerl_jax.cerl import task_networks
-    states, metrics = trajectory
+    _, metrics = trajectory
     config = CONFIG.replace(update_order="during_rollouts")
     step = jax.jit(lambda s, hold: cerl.generation(s, config, TASK, hold))
     train = jax.jit(lambda learners, buffer, key, n: portfolio.train(learners, buffer, key, n,
