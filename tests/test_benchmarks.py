@@ -1,4 +1,4 @@
-"""Benchmark helpers: the kernel profile's arithmetic and the phase timings' never-ending task."""
+"""Benchmark helpers: the kernel profile's arithmetic, the phase timings' never-ending task and the overlap loops."""
 import gzip
 import json
 import pathlib
@@ -12,6 +12,7 @@ import envs
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 import kernels  # noqa: E402
+import overlap  # noqa: E402
 import phases  # noqa: E402
 import suite  # noqa: E402
 
@@ -59,3 +60,17 @@ def test_suite_children_get_the_part_flags_after_the_callers(tmp_path, monkeypat
     result, _ = suite.run_json([failing], tmp_path / "log", 60)
     assert result["error"].startswith("exit 1") and "broken" in result["error"]
     assert "XLA_FLAGS='--xla_a=1'" in (tmp_path / "log").read_text()
+
+
+def test_overlap_loops_compute_what_each_part_computes_alone():
+    from cerl_jax.config import CERLConfig
+    config = CERLConfig(hidden_sizes=(8, 8), buffer_capacity=512, batch_size=16)
+    loops = overlap.programs(phases.never_ending(envs.make("point")), config, envs_=3, steps=3, cycles=2)
+    physics, _ = jax.jit(loops["physics"][0])(*loops["physics"][1:])
+    _, updates = jax.jit(loops["updates"][0])(*loops["updates"][1:])
+    assert not np.allclose(physics.obs, loops["physics"][1].obs)  # the envs moved and the learners trained
+    assert not np.allclose(updates.critic_opt[0].count, 0)
+    for name in ("both_one_stream", "both_two_streams"):
+        both = jax.jit(loops[name][0])(*loops[name][1:])
+        for a, b in zip(jax.tree.leaves(both), jax.tree.leaves((physics, updates))):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)

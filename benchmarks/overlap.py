@@ -1,0 +1,101 @@
+"""Can the learners' updates run beside the physics? A loop of env steps with a fixed number of TD3 cycles in
+each step, against each part alone, with the cycles on the default stream and on a second one (`compute_on`).
+
+The cycles of one step have no loop of their own (their count is static), so the host can issue them and go on
+to the physics, whose solver loops it must drive; the second stream needs
+XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true and does nothing on a CPU."""
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from cerl_jax import cerl, portfolio
+from cerl_jax.config import CERLConfig
+from phases import full_buffer, never_ending
+
+
+def timed(fn, *args, repeats: int):
+    """(compile and first call, fastest of `repeats` later calls) in seconds."""
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
+    first, times = time.perf_counter() - start, []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - start)
+    return round(first, 2), round(min(times), 4)
+
+
+def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int):
+    """The four loops of `steps` iterations: physics, updates, both on one stream, both on two streams."""
+    nets = cerl.task_networks(task, config)
+    learners = cerl.init(jax.random.PRNGKey(0), config, task).portfolio
+    buffer = full_buffer(config, task, jax.random.PRNGKey(1))
+    actors = jax.vmap(lambda key: nets.init_actor(key, task.obs_size))(jax.random.split(jax.random.PRNGKey(2), envs_))
+    env_state = jax.vmap(task.reset)(jax.random.split(jax.random.PRNGKey(3), envs_))
+
+    def physics(env_state):
+        return jax.vmap(task.step)(env_state, jax.vmap(nets.act)(actors, env_state.obs))
+
+    def updates(learners, i):
+        return portfolio.train(learners, buffer, jax.random.fold_in(jax.random.PRNGKey(4), i), cycles, nets,
+                               config)[0]
+
+    def side(learners, i):
+        from jax.experimental.compute_on import compute_on
+        with compute_on("gpu_stream:1"):
+            return jax.jit(updates)(learners, i)
+
+    def loop(body):
+        return lambda env_state, learners: jax.lax.fori_loop(0, steps, body, (env_state, learners))
+
+    return dict(
+        physics=(loop(lambda i, c: (physics(c[0]), c[1])), env_state, learners),
+        updates=(loop(lambda i, c: (c[0], updates(c[1], i))), env_state, learners),
+        both_one_stream=(loop(lambda i, c: (physics(c[0]), updates(c[1], i))), env_state, learners),
+        both_two_streams=(loop(lambda i, c: (physics(c[0]), side(c[1], i))), env_state, learners))
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--task", default="humanoid")
+    p.add_argument("--envs", type=int, default=70, help="envs stepped together (one seed's generation batch)")
+    p.add_argument("--steps", type=int, default=300, help="loop iterations")
+    p.add_argument("--cycles", type=int, default=4, help="TD3 cycles of every learner in each iteration")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--small", action="store_true", help="tiny networks and buffer (a CPU check of the script)")
+    p.add_argument("--only", default=None, help="comma-separated subset of the loops")
+    a = p.parse_args()
+    config = CERLConfig()
+    if a.small:
+        config = config.replace(hidden_sizes=(16, 16), buffer_capacity=20_000)
+    task = never_ending(envs.make(a.task))
+    times = {}
+    for name, (fn, *args) in programs(task, config, a.envs, a.steps, a.cycles).items():
+        if a.only and name not in a.only.split(","):
+            continue
+        try:
+            times[name] = timed(fn, *args, repeats=a.repeats)
+        except Exception as error:  # an XLA that cannot place the work on a second stream says so here
+            times[name] = f"{type(error).__name__}: {str(error)[:300]}"
+        print(name, times[name], flush=True)
+    ms = {n: 1000 * t[1] / a.steps for n, t in times.items() if isinstance(t, tuple)}
+    if {"physics", "updates", "both_two_streams"} <= set(ms):
+        hidden = ms["physics"] + ms["updates"] - ms["both_two_streams"]
+        ms["hidden_by_two_streams"] = hidden
+    print("| loop (per iteration) | ms |\n| --- | --- |")
+    for n, v in ms.items():
+        print(f"| {n} | {v:.3f} |")
+    if "hidden_by_two_streams" in ms:
+        print(f"two streams hid {ms['hidden_by_two_streams'] / min(ms['physics'], ms['updates']):.0%} of the "
+              "shorter part")
+    print(json.dumps(dict(device=jax.devices()[0].device_kind, task=a.task, envs=a.envs, steps=a.steps,
+                          cycles=a.cycles, seconds=times, per_iteration_ms=ms)))
+
+
+if __name__ == "__main__":
+    main()
