@@ -157,9 +157,15 @@ def portfolio_update(portfolio: LearnerState, batches, keys, networks: Networks,
     return jax.vmap(lambda s, b, k: td3_update(s, b, k, networks, config))(portfolio, batches, keys)
 
 
+# Cycles per chunk of a traced cycle count: a GPU reads a loop's condition back to the host in each iteration,
+# unless the compiler knows the loop's trip count, so a traced count runs in chunks of this many cycles.
+CYCLES_PER_CHUNK = 8
+
+
 def train(portfolio: LearnerState, buffer: replay.ReplayBuffer, key, num_cycles, networks: Networks,
           config: CERLConfig):
-    """num_cycles (may be traced) TD3 cycles of every learner, each learner sampling its own minibatches."""
+    """num_cycles (may be traced) TD3 cycles of every learner, each learner sampling its own minibatches;
+    cycle i draws its keys from fold_in(key, i), so how the cycles are looped over changes nothing."""
     num_learners = jax.tree.leaves(portfolio)[0].shape[0]
     per_cycle = num_learners * config.policy_delay
 
@@ -174,4 +180,14 @@ def train(portfolio: LearnerState, buffer: replay.ReplayBuffer, key, num_cycles,
         return cycle(portfolio, sample(sample_key), jax.random.split(update_key, num_learners))
 
     zeros = jnp.zeros((num_learners,), jnp.float32)
-    return jax.lax.fori_loop(0, num_cycles, body, (portfolio, UpdateInfo(zeros, zeros, zeros)))
+    carry = (portfolio, UpdateInfo(zeros, zeros, zeros))
+    if isinstance(num_cycles, int):
+        return jax.lax.fori_loop(0, num_cycles, body, carry)
+    chunks = num_cycles // CYCLES_PER_CHUNK
+
+    def chunk(c, carry):
+        first = c * CYCLES_PER_CHUNK
+        return jax.lax.fori_loop(0, CYCLES_PER_CHUNK, lambda j, carry: body(first + j, carry), carry)
+
+    carry = jax.lax.fori_loop(0, chunks, chunk, carry)
+    return jax.lax.fori_loop(chunks * CYCLES_PER_CHUNK, num_cycles, body, carry)
