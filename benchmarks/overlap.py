@@ -33,10 +33,11 @@ def timed(fn, *args, repeats: int):
 def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int):
     """The four loops of `steps` iterations: physics, updates, both on one stream, both on two streams."""
     nets = cerl.task_networks(task, config)
-    learners = cerl.init(jax.random.PRNGKey(0), config, task).portfolio
+    learners = portfolio.init_portfolio(jax.random.PRNGKey(0), nets, task.obs_size, config)
     buffer = full_buffer(config, task, jax.random.PRNGKey(1))
-    actors = jax.vmap(lambda key: nets.init_actor(key, task.obs_size))(jax.random.split(jax.random.PRNGKey(2), envs_))
-    env_state = jax.vmap(task.reset)(jax.random.split(jax.random.PRNGKey(3), envs_))
+    actors = jax.jit(jax.vmap(lambda key: nets.init_actor(key, task.obs_size)))(
+        jax.random.split(jax.random.PRNGKey(2), envs_))
+    env_state = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.PRNGKey(3), envs_))
 
     def physics(env_state):
         return jax.vmap(task.step)(env_state, jax.vmap(nets.act)(actors, env_state.obs))

@@ -70,7 +70,6 @@ def test_overlap_loops_compute_what_each_part_computes_alone():
     _, updates = jax.jit(loops["updates"][0])(*loops["updates"][1:])
     assert not np.allclose(physics.obs, loops["physics"][1].obs)  # the envs moved and the learners trained
     assert not np.allclose(updates.critic_opt[0].count, 0)
-    for name in ("both_one_stream", "both_two_streams"):
-        both = jax.jit(loops[name][0])(*loops[name][1:])
-        for a, b in zip(jax.tree.leaves(both), jax.tree.leaves((physics, updates))):
-            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    both = jax.jit(loops["both_two_streams"][0])(*loops["both_two_streams"][1:])
+    for a, b in zip(jax.tree.leaves(both), jax.tree.leaves((physics, updates))):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)

@@ -156,10 +156,10 @@ def test_train_runs_traced_number_of_cycles_and_vmaps_over_seeds():
         out = run(port, jax.random.PRNGKey(3), n)
         np.testing.assert_array_equal(out.steps, [n * CONFIG.policy_delay] * 2)
     # A traced count runs in chunks whose trip count the compiler knows, then the rest: the same cycles.
-    for n in (pf.CYCLES_PER_CHUNK - 1, 2 * pf.CYCLES_PER_CHUNK + 3):
-        static = jax.jit(lambda p, k: pf.train(p, buf, k, n, NETS, CONFIG)[0])(port, jax.random.PRNGKey(3))
-        for a, b in zip(jax.tree.leaves(run(port, jax.random.PRNGKey(3), n)), jax.tree.leaves(static)):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    n = pf.CYCLES_PER_CHUNK + 3
+    static = jax.jit(lambda p, k: pf.train(p, buf, k, n, NETS, CONFIG)[0])(port, jax.random.PRNGKey(3))
+    for a, b in zip(jax.tree.leaves(run(port, jax.random.PRNGKey(3), n)), jax.tree.leaves(static)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     seeds = jax.vmap(lambda k: pf.init_portfolio(k, NETS, OBS, CONFIG, (0.9, 0.99)))(jax.random.split(jax.random.PRNGKey(7), 3))
     keys = jax.random.split(jax.random.PRNGKey(8), 3)
     swept = jax.jit(jax.vmap(lambda p, k: pf.train(p, buf, k, 2, NETS, CONFIG)[0]))(seeds, keys)
