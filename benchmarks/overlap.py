@@ -57,8 +57,8 @@ def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int):
     return dict(
         physics=(loop(lambda i, c: (physics(c[0]), c[1])), env_state, learners),
         updates=(loop(lambda i, c: (c[0], updates(c[1], i))), env_state, learners),
-        both_one_stream=(loop(lambda i, c: (physics(c[0]), updates(c[1], i))), env_state, learners),
-        both_two_streams=(loop(lambda i, c: (physics(c[0]), side(c[1], i))), env_state, learners))
+        both_two_streams=(loop(lambda i, c: (physics(c[0]), side(c[1], i))), env_state, learners),
+        both_one_stream=(loop(lambda i, c: (physics(c[0]), updates(c[1], i))), env_state, learners))
 
 
 def main():

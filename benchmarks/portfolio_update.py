@@ -33,14 +33,25 @@ def main():
     p.add_argument("--obs", type=int, default=244)
     p.add_argument("--act", type=int, default=17)
     p.add_argument("--capacity", type=int, default=100_000)
+    p.add_argument("--traced", action="store_true",
+                   help="the cycle count a traced value, as in a generation (default: known to the compiler)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help=f"cycles per chunk of a traced count (default: {portfolio.CYCLES_PER_CHUNK})")
     a = p.parse_args()
+    if a.chunk:
+        portfolio.CYCLES_PER_CHUNK = a.chunk
     config, nets, learners, buf = paper_sized(a.learners, a.obs, a.act, a.capacity)
     cycles = a.steps // config.policy_delay
-    train = jax.jit(lambda l, k: portfolio.train(l, buf, k, cycles, nets, config)[0])
+    if a.traced:
+        counted = jax.jit(lambda l, k, n: portfolio.train(l, buf, k, n, nets, config)[0])
+        train = lambda l, k: counted(l, k, jnp.int32(cycles))
+    else:
+        train = jax.jit(lambda l, k: portfolio.train(l, buf, k, cycles, nets, config)[0])
     t = time.time(); learners = jax.block_until_ready(train(learners, jax.random.PRNGKey(2))); compile_s = time.time() - t
     t = time.time(); jax.block_until_ready(train(learners, jax.random.PRNGKey(3))); dt = time.time() - t
     steps = cycles * config.policy_delay
     print(json.dumps(dict(impl="cerl_jax", learners=a.learners, device=jax.devices()[0].device_kind,
+                          traced=a.traced, chunk=portfolio.CYCLES_PER_CHUNK if a.traced else None,
                           compile_s=round(compile_s, 1), scan_steps_per_s=round(steps / dt),
                           learner_updates_per_s=round(a.learners * steps / dt))))
 
