@@ -93,6 +93,10 @@ def main():
         if a.baseline and "error" not in ours and "error" not in results["baseline_update"]:
             text += f": {ours['scan_steps_per_s'] / results['baseline_update']['scan_steps_per_s']:.2f}x the baseline"
         row("portfolio.train, same sizes", text)
+        traced, _ = run_json([ROOT / "benchmarks" / "portfolio_update.py", "--traced"], log, a.timeout)
+        results["update_traced"] = traced
+        row("portfolio.train, the cycle count traced as in a generation",
+            traced.get("error") or f"{traced['scan_steps_per_s']:,} scan steps/s (chunks of {traced['chunk']} cycles)")
 
     if "kernels" in parts:
         res, _ = run_json([ROOT / "benchmarks" / "kernels.py", "--out", out / "kernels"], log, a.timeout)
