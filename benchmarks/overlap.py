@@ -38,6 +38,7 @@ def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int):
     actors = jax.jit(jax.vmap(lambda key: nets.init_actor(key, task.obs_size)))(
         jax.random.split(jax.random.PRNGKey(2), envs_))
     env_state = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.PRNGKey(3), envs_))
+    n = jnp.int32(steps)
 
     def physics(env_state):
         return jax.vmap(task.step)(env_state, jax.vmap(nets.act)(actors, env_state.obs))
@@ -51,14 +52,14 @@ def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int):
         with compute_on("gpu_stream:1"):
             return jax.jit(updates)(learners, i)
 
-    def loop(body):
-        return lambda env_state, learners: jax.lax.fori_loop(0, steps, body, (env_state, learners))
+    def loop(body):  # the step count is traced, so each iteration ends on the host as a rollout step does
+        return lambda env_state, learners, n: jax.lax.fori_loop(0, n, body, (env_state, learners))
 
     return dict(
-        physics=(loop(lambda i, c: (physics(c[0]), c[1])), env_state, learners),
-        updates=(loop(lambda i, c: (c[0], updates(c[1], i))), env_state, learners),
-        both_two_streams=(loop(lambda i, c: (physics(c[0]), side(c[1], i))), env_state, learners),
-        both_one_stream=(loop(lambda i, c: (physics(c[0]), updates(c[1], i))), env_state, learners))
+        physics=(loop(lambda i, c: (physics(c[0]), c[1])), env_state, learners, n),
+        updates=(loop(lambda i, c: (c[0], updates(c[1], i))), env_state, learners, n),
+        both_two_streams=(loop(lambda i, c: (physics(c[0]), side(c[1], i))), env_state, learners, n),
+        both_one_stream=(loop(lambda i, c: (physics(c[0]), updates(c[1], i))), env_state, learners, n))
 
 
 def main():
