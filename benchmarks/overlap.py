@@ -6,7 +6,6 @@ to the physics, whose solver loops it must drive; the second stream needs
 XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true and does nothing on a CPU."""
 import argparse
 import json
-import time
 
 import jax
 import jax.numpy as jnp
@@ -14,20 +13,7 @@ import jax.numpy as jnp
 import envs
 from cerl_jax import cerl, portfolio
 from cerl_jax.config import CERLConfig
-from phases import full_buffer, never_ending
-
-
-def timed(fn, *args, repeats: int):
-    """(compile and first call, fastest of `repeats` later calls) in seconds."""
-    start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    jax.block_until_ready(compiled(*args))
-    first, times = time.perf_counter() - start, []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
-    return round(first, 2), round(min(times), 4)
+from phases import full_buffer, never_ending, on_side_stream, seconds
 
 
 def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int):
@@ -47,10 +33,7 @@ def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int):
         return portfolio.train(learners, buffer, jax.random.fold_in(jax.random.PRNGKey(4), i), cycles, nets,
                                config)[0]
 
-    def side(learners, i):
-        from jax.experimental.compute_on import compute_on
-        with compute_on("gpu_stream:1"):
-            return jax.jit(updates)(learners, i)
+    side = on_side_stream(updates)
 
     def loop(body):  # the step count is traced, so each iteration ends on the host as a rollout step does
         return lambda env_state, learners, n: jax.lax.fori_loop(0, n, body, (env_state, learners))
@@ -81,7 +64,8 @@ def main():
         if a.only and name not in a.only.split(","):
             continue
         try:
-            times[name] = timed(fn, *args, repeats=a.repeats)
+            first, best = seconds(jax.jit(fn), *args, repeats=a.repeats)  # the first includes the compile
+            times[name] = round(first, 2), round(best, 4)
         except Exception as error:  # an XLA that cannot place the work on a second stream says so here
             times[name] = f"{type(error).__name__}: {str(error)[:300]}"
         print(name, times[name], flush=True)

@@ -61,14 +61,14 @@ def full_buffer(config: CERLConfig, task, key):
     return replay.ReplayBuffer(data, jnp.zeros((), jnp.int32), jnp.asarray(n, jnp.int32))
 
 
-def on_side_stream(train):
-    """`portfolio.train` issued on a second GPU stream (`compute_on`), so that XLA may run the updates beside the
+def on_side_stream(fn, static_argnums=()):
+    """`fn` (e.g. `portfolio.train`) issued on a second GPU stream (`compute_on`), so that XLA may run it beside the
     rollout loop; needs XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true, and does nothing on a CPU."""
     from jax.experimental.compute_on import compute_on
 
     def wrapped(*args):
         with compute_on("gpu_stream:1"):
-            return jax.jit(train, static_argnums=(4, 5))(*args)
+            return jax.jit(fn, static_argnums=static_argnums)(*args)
 
     return wrapped
 
@@ -177,7 +177,7 @@ def main():
                    help="only the whole generations, the updates issued on a second GPU stream")
     a = p.parse_args()
     if a.side_stream:
-        portfolio.train = on_side_stream(portfolio.train)
+        portfolio.train = on_side_stream(portfolio.train, static_argnums=(4, 5))  # networks and config
     config = CERLConfig()
     if a.small:
         config = config.replace(hidden_sizes=(16, 16), buffer_capacity=20_000, max_episode_steps=50)

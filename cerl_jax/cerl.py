@@ -272,7 +272,8 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     nan = jnp.float32(jnp.nan)
     metrics = Metrics(
         generation=jnp.where(going, gen, state.generation), env_steps=env_steps, generation_steps=generation_steps,
-        champion_score=champion_score, champion_steps=tested_at, pop_max=jnp.max(fitness) if k else nan, pop_mean=jnp.mean(fitness) if k else nan,
+        champion_score=champion_score, champion_steps=tested_at, pop_max=jnp.max(fitness) if k else nan,
+        pop_mean=jnp.mean(fitness) if k else nan,
         fitness=fitness, buffer_size=buffer.size if q else jnp.zeros((), jnp.int32), updates=learn["updates"],
         learner_value=learners.value if q else zeros_q,
         learner_count=learners.count if q else zeros_q.astype(jnp.int32),
