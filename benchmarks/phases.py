@@ -64,11 +64,21 @@ def full_buffer(config: CERLConfig, task, key):
 def on_side_stream(fn, static_argnums=()):
     """`fn` (e.g. `portfolio.train`) issued on a second GPU stream (`compute_on`), so that XLA may run it beside the
     rollout loop; needs XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true, and does nothing on a CPU."""
-    from jax.experimental.compute_on import compute_on
+    import inspect
+    from jax.experimental import compute_on as co
 
     def wrapped(*args):
-        with compute_on("gpu_stream:1"):
-            return jax.jit(fn, static_argnums=static_argnums)(*args)
+        if "out_memory_spaces" not in inspect.signature(co.compute_on).parameters:  # jax < 0.11: a context manager
+            with co.compute_on("gpu_stream:1"):
+                return jax.jit(fn, static_argnums=static_argnums)(*args)
+        static = {i: args[i] for i in static_argnums}  # jax >= 0.11: a transform of a function of arrays only
+
+        def of_arrays(*arrays):
+            rest = iter(arrays)
+            return fn(*(static[i] if i in static else next(rest) for i in range(len(args))))
+
+        return co.compute_on(of_arrays, compute_type="gpu_stream:1", out_memory_spaces=jax.memory.Space.Device)(
+            *(a for i, a in enumerate(args) if i not in static))
 
     return wrapped
 
