@@ -43,6 +43,9 @@ class CERLState:
     champion: Any  # the fittest member of the last generation (before any, a random actor)
     best_actor: Any  # parameters of the best champion tested so far
     best_score: jax.Array
+    # update_order="during_rollouts": the last generation's transitions and their mask, which enter the buffer
+    # at the start of the next one (None otherwise).
+    pending: Any = None
 
 
 @struct.dataclass
@@ -113,17 +116,21 @@ def init(key, config: CERLConfig, task, hparams: Hyperparams | None = None, gamm
     if config.pop_size:
         keys = jax.random.split(pop_key, config.pop_size)
         pop = jax.vmap(lambda k: networks.init_actor(k, task.obs_size))(keys)
-    learners = buffer = None
+    learners = buffer = pending = None
     if config.num_learners:
         learners = portfolio.init_portfolio(learner_key, networks, task.obs_size, config, gammas)
         buffer = replay.init(example_transition(task), config.buffer_capacity)
+    if config.num_learners and config.update_order == "during_rollouts":
+        rows = (config.pop_size + config.rollout_size) * episode_limit(config, task)
+        pending = (jax.tree.map(lambda x: jnp.zeros((rows,) + x.shape, x.dtype), example_transition(task)),
+                   jnp.zeros((rows,), bool))
     return CERLState(
         population=pop, portfolio=learners, buffer=buffer,
         allocation=allocation.initial_allocation(config.num_learners, config.rollout_size),
         hparams=Hyperparams.from_config(config) if hparams is None else hparams, key=run_key,
         generation=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
         update_debt=jnp.zeros((), jnp.float32), champion=first, best_actor=jax.tree.map(jnp.copy, first),
-        best_score=jnp.full((), -jnp.inf, jnp.float32))
+        best_score=jnp.full((), -jnp.inf, jnp.float32), pending=pending)
 
 
 def _concat(*trees):
@@ -156,7 +163,8 @@ def _owed_cycles(owed, config: CERLConfig):
 def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_steps, keys, config: CERLConfig,
                     networks: Networks, trained=None):
     """Algorithm 2's learner part: values and counts, the shared buffer, the updates, the next allocation.
-    `trained` (update_order="during_rollouts"): the learners and update info already trained on the old buffer."""
+    `trained` (update_order="during_rollouts"): the learners, update info, cycles and the buffer they trained on;
+    this generation's transitions are then returned as pending, for the next generation to insert."""
     k, b = config.pop_size, config.rollout_size
     train_key, alloc_key = keys
     learners = state.portfolio if trained is None else trained[0]
@@ -172,16 +180,22 @@ def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_step
     bad_rows = jnp.sum(valid & ~finite_rows)
     if config.drop_nonfinite_transitions:
         valid = valid & finite_rows
-    buffer = replay.add(state.buffer, transitions, valid)
+    pending = None
+    if trained is None:
+        buffer = replay.add(state.buffer, transitions, valid)
+        size = buffer.size
+    else:  # inserted at the start of the next generation, so that XLA need not copy the buffer the updates read
+        buffer, pending = trained[3], (transitions, valid)
+        size = jnp.minimum(buffer.size + jnp.sum(valid, dtype=jnp.int32), buffer.capacity)
     # As many updates per learner as env steps were taken, once the buffer holds enough batches.
-    ready = buffer.size > config.min_buffer_size
+    ready = size > config.min_buffer_size
     if trained is None:
         owed = jnp.where(ready, state.update_debt + generation_steps * config.updates_per_step, 0.0)
         cycles = _owed_cycles(owed, config)
         learners, info = portfolio.train(learners, buffer, train_key, cycles, networks, config)
         debt = owed - cycles * config.policy_delay
     else:  # this generation's steps are owed to the next one
-        info, cycles = trained[1:]
+        info, cycles = trained[1:3]
         debt = jnp.where(ready, state.update_debt - cycles * config.policy_delay
                          + generation_steps * config.updates_per_step, 0.0)
     # Recompute the allocation by UCB for the next generation.
@@ -189,7 +203,7 @@ def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_step
                                                   config.value_normalisation)
     return learners, buffer, new_allocation, dict(
         info=info, updates=cycles * config.policy_delay, update_debt=debt, bad_rows=bad_rows,
-        slot_scores=slot_scores)
+        slot_scores=slot_scores, buffer_size=size, pending=pending)
 
 
 def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[CERLState, Metrics]:
@@ -201,19 +215,21 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     key, k_roll, k_evo, k_train, k_alloc, k_test = jax.random.split(state.key, 6)
     learners, pop, buffer = state.portfolio, state.population, state.buffer
 
-    # update_order="during_rollouts": the learners train on the buffer as it was, for the updates owed, while
-    # the rollouts (independent of it: they use the learners' actors as they were) run.
+    going = jnp.logical_not(hold)
+    # update_order="during_rollouts": the last generation's transitions enter the buffer, and the learners train
+    # on it, for the updates owed, while the rollouts (independent of it: they use the learners' actors as they
+    # were) run.
     trained = None
     if q and config.update_order == "during_rollouts":
+        buffer = replay.add(buffer, state.pending[0], state.pending[1] & going)
         cycles = jnp.where(hold, 0, _owed_cycles(state.update_debt, config))
-        trained = (*portfolio.train(learners, buffer, k_train, cycles, networks, config), cycles)
+        trained = (*portfolio.train(learners, buffer, k_train, cycles, networks, config), cycles, buffer)
 
     # Evaluate the population (no noise) and run the b learner rollouts (noise sigma) together in one batch;
     # with concurrent_test the last champion and the learners' test episodes step in the same batch.
     # Test episodes run every test_every generations; in the others their envs take no step.
     actors = _concat(pop, _take(learners.actor, state.allocation) if b else None)
     noise = jnp.concatenate([jnp.zeros(k), jnp.full(b, state.hparams.exploration_noise)])
-    going = jnp.logical_not(hold)
     testing = (state.generation % config.test_every == 0) & going
     active = jnp.full(k + b, going)
     if config.concurrent_test:
@@ -239,7 +255,8 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     # The portfolio learns from the shared buffer; the resource manager reallocates the rollouts.
     zeros_q = jnp.zeros((q,), jnp.float32)
     learn = dict(info=portfolio.UpdateInfo(zeros_q, zeros_q, zeros_q), updates=jnp.zeros((), jnp.int32),
-                 update_debt=state.update_debt, bad_rows=jnp.zeros((), jnp.int32), slot_scores=zeros_q[:0])
+                 update_debt=state.update_debt, bad_rows=jnp.zeros((), jnp.int32), slot_scores=zeros_q[:0],
+                 buffer_size=jnp.zeros((), jnp.int32), pending=None)
     new_allocation = state.allocation
     if q:
         learners, buffer, new_allocation, learn = _portfolio_step(state, episodes, generation_steps,
@@ -274,7 +291,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
         generation=jnp.where(going, gen, state.generation), env_steps=env_steps, generation_steps=generation_steps,
         champion_score=champion_score, champion_steps=tested_at, pop_max=jnp.max(fitness) if k else nan,
         pop_mean=jnp.mean(fitness) if k else nan,
-        fitness=fitness, buffer_size=buffer.size if q else jnp.zeros((), jnp.int32), updates=learn["updates"],
+        fitness=fitness, buffer_size=learn["buffer_size"], updates=learn["updates"],
         learner_value=learners.value if q else zeros_q,
         learner_count=learners.count if q else zeros_q.astype(jnp.int32),
         learner_share=allocation.allocation_shares(state.allocation, q) if q else zeros_q,
@@ -291,7 +308,8 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     new_state = state.replace(
         population=pop, portfolio=learners, buffer=None, allocation=new_allocation, key=key, generation=gen,
         env_steps=env_steps, update_debt=learn["update_debt"], champion=champion_actor, best_actor=best_actor,
-        best_score=jnp.fmax(state.best_score, champion_score))  # a NaN test score never becomes the best
+        best_score=jnp.fmax(state.best_score, champion_score),  # a NaN test score never becomes the best
+        pending=learn["pending"])
     # A held member took no step, so its buffer is unchanged; everything else goes back to the old state.
     new_state = jax.tree.map(lambda n, o: jnp.where(going, n, o), new_state, state.replace(buffer=None))
     new_state = new_state.replace(buffer=buffer)

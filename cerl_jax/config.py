@@ -51,7 +51,8 @@ class CERLConfig:
     learning_starts_batches: int = 10  # no updates until the buffer holds more than this many batches
     # "after_rollouts": Algorithm 2, the learners train after the generation's rollouts, for its env steps, on a
     # buffer that holds them; "during_rollouts": the original code, they train while the rollouts run, on the
-    # buffer as it was before them, for the env steps of the generations before.
+    # buffer as it was before them, for the env steps of the generations before (a generation's transitions
+    # wait in CERLState.pending and enter the buffer at the start of the next).
     update_order: str = "after_rollouts"
 
     # Shared replay buffer.

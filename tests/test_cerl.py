@@ -63,26 +63,32 @@ def test_updates_follow_env_steps_once_the_buffer_is_ready(trajectory):
 
 def test_learning_during_rollouts_trains_on_the_buffer_before_them_for_the_steps_owed(trajectory):
     """update_order="during_rollouts" (the original code): the updates of generation g use the buffer as it was
-    before g's rollouts, and as many updates as the env steps of the generations before g; a held member owes
-    updates but runs none."""
-    from cerl_jax import portfolio
+    before g's rollouts (the state's buffer plus the transitions pending from g-1), and as many updates as the env
+    steps of the generations before g; a held member owes updates but runs none."""
+    from cerl_jax import portfolio, replay
     from cerl_jax.cerl import task_networks
     _, metrics = trajectory
     config = CONFIG.replace(update_order="during_rollouts")
     step = jax.jit(lambda s, hold: cerl.generation(s, config, TASK, hold))
     train = jax.jit(lambda learners, buffer, key, n: portfolio.train(learners, buffer, key, n,
                                                                      task_networks(TASK, config), config)[0])
-    state, owed = cerl.init(jax.random.PRNGKey(0), config, TASK), 0.0
+    state, owed, total = cerl.init(jax.random.PRNGKey(0), config, TASK), 0.0, 0
     for g in range(5):
         before = state
         state, m = step(state, False)
+        total += int(m.generation_steps)
+        seen = replay.add(state.buffer, *state.pending)  # every transition so far, as in the default order
+        assert int(seen.size) == min(total, config.buffer_capacity) == int(m.buffer_size)
+        assert int(seen.position) == total % config.buffer_capacity
+        assert int(jnp.sum(state.pending[1])) == int(m.generation_steps)
         cycles = int(owed // config.policy_delay)
         assert int(m.updates) == cycles * config.policy_delay
         owed = owed - cycles * config.policy_delay + int(m.generation_steps) if int(m.buffer_size) > \
             config.min_buffer_size else 0.0
         np.testing.assert_allclose(float(state.update_debt), owed)
         # The learners equal a train on the old buffer with the generation's train key.
-        trained = train(before.portfolio, before.buffer, jax.random.split(before.key, 6)[3], cycles)
+        trained = train(before.portfolio, replay.add(before.buffer, *before.pending),
+                        jax.random.split(before.key, 6)[3], cycles)
         for field in ("actor", "critic", "target_actor", "target_critic", "steps"):
             for a, b in zip(jax.tree.leaves(getattr(trained, field)), jax.tree.leaves(getattr(state.portfolio, field))):
                 np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
@@ -93,6 +99,17 @@ def test_learning_during_rollouts_trains_on_the_buffer_before_them_for_the_steps
     assert owed >= config.policy_delay
     held, m = step(state, True)
     assert int(m.updates) == 0 and leaves_equal(held, state)
+
+
+@pytest.mark.parametrize("order", ["after_rollouts", "during_rollouts"])
+def test_a_donated_generation_needs_no_second_buffer(order):
+    """XLA writes the buffer in place in either update order: the compiled generation's scratch memory is far
+    below the buffer's bytes (a copy for the updates to read would add a whole buffer)."""
+    config = CONFIG.replace(buffer_capacity=100_000, update_order=order)
+    state = cerl.init(jax.random.PRNGKey(0), config, TASK)
+    compiled = jax.jit(lambda s: cerl.generation(s, config, TASK), donate_argnums=0).lower(state).compile()
+    buffer_bytes = sum(x.nbytes for x in jax.tree.leaves(state.buffer))
+    assert compiled.memory_analysis().temp_size_in_bytes < 0.25 * buffer_bytes
 
 
 def test_elites_survive_unchanged(trajectory):
