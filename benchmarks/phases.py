@@ -149,6 +149,8 @@ def _generations(state, config: CERLConfig, task, repeats: int, times: dict):
     compiled = {}
     for order in ("after_rollouts", "during_rollouts"):
         cfg = config.replace(update_order=order)
+        if order == "during_rollouts":  # its state carries the transitions waiting for the next generation
+            state = state.replace(pending=cerl.init(jax.random.PRNGKey(0), cfg, task).pending)
         # A late generation of either order runs the same number of updates: one per env step.
         owed = 0.0 if order == "after_rollouts" else float(steps * config.updates_per_step)
         start = time.perf_counter()

@@ -221,6 +221,9 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     # were) run.
     trained = None
     if q and config.update_order == "during_rollouts":
+        if state.pending is None:
+            raise ValueError('update_order="during_rollouts" needs a state made by cerl.init with that order: '
+                             "its transitions wait in state.pending, which this state lacks")
         buffer = replay.add(buffer, state.pending[0], state.pending[1] & going)
         cycles = jnp.where(hold, 0, _owed_cycles(state.update_debt, config))
         trained = (*portfolio.train(learners, buffer, k_train, cycles, networks, config), cycles, buffer)
