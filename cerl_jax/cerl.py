@@ -43,8 +43,8 @@ class CERLState:
     champion: Any  # the fittest member of the last generation (before any, a random actor)
     best_actor: Any  # parameters of the best champion tested so far
     best_score: jax.Array
-    # update_order="during_rollouts": the last generation's transitions and their mask, which enter the buffer
-    # at the start of the next one (None otherwise).
+    # update_order="during_rollouts": (transitions, valid mask) of the last generation, which enter the buffer at
+    # the start of the next one (None otherwise).
     pending: Any = None
 
 
@@ -224,7 +224,8 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
         if state.pending is None:
             raise ValueError('update_order="during_rollouts" needs a state made by cerl.init with that order: '
                              "its transitions wait in state.pending, which this state lacks")
-        buffer = replay.add(buffer, state.pending[0], state.pending[1] & going)
+        waiting, waiting_valid = state.pending
+        buffer = replay.add(buffer, waiting, waiting_valid & going)
         cycles = jnp.where(hold, 0, _owed_cycles(state.update_debt, config))
         trained = (*portfolio.train(learners, buffer, k_train, cycles, networks, config), cycles, buffer)
 
