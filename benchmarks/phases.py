@@ -66,12 +66,13 @@ def on_side_stream(fn, static_argnums=()):
     rollout loop; needs XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true, and does nothing on a CPU."""
     import inspect
     from jax.experimental import compute_on as co
+    transform = "out_memory_spaces" in inspect.signature(co.compute_on).parameters  # jax >= 0.11
 
     def wrapped(*args):
-        if "out_memory_spaces" not in inspect.signature(co.compute_on).parameters:  # jax < 0.11: a context manager
+        if not transform:  # jax < 0.11: a context manager
             with co.compute_on("gpu_stream:1"):
                 return jax.jit(fn, static_argnums=static_argnums)(*args)
-        static = {i: args[i] for i in static_argnums}  # jax >= 0.11: a transform of a function of arrays only
+        static = {i: args[i] for i in static_argnums}  # a transform of a function of arrays only
 
         def of_arrays(*arrays):
             rest = iter(arrays)
@@ -150,7 +151,7 @@ def _generations(state, config: CERLConfig, task, repeats: int, times: dict):
     for order in ("after_rollouts", "during_rollouts"):
         cfg = config.replace(update_order=order)
         if order == "during_rollouts":  # its state carries the transitions waiting for the next generation
-            state = state.replace(pending=cerl.init(jax.random.PRNGKey(0), cfg, task).pending)
+            state = state.replace(pending=cerl.no_pending(cfg, task))
         # A late generation of either order runs the same number of updates: one per env step.
         owed = 0.0 if order == "after_rollouts" else float(steps * config.updates_per_step)
         start = time.perf_counter()

@@ -121,9 +121,7 @@ def init(key, config: CERLConfig, task, hparams: Hyperparams | None = None, gamm
         learners = portfolio.init_portfolio(learner_key, networks, task.obs_size, config, gammas)
         buffer = replay.init(example_transition(task), config.buffer_capacity)
     if config.num_learners and config.update_order == "during_rollouts":
-        rows = (config.pop_size + config.rollout_size) * episode_limit(config, task)
-        pending = (jax.tree.map(lambda x: jnp.zeros((rows,) + x.shape, x.dtype), example_transition(task)),
-                   jnp.zeros((rows,), bool))
+        pending = no_pending(config, task)
     return CERLState(
         population=pop, portfolio=learners, buffer=buffer,
         allocation=allocation.initial_allocation(config.num_learners, config.rollout_size),
@@ -131,6 +129,13 @@ def init(key, config: CERLConfig, task, hparams: Hyperparams | None = None, gamm
         generation=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
         update_debt=jnp.zeros((), jnp.float32), champion=first, best_actor=jax.tree.map(jnp.copy, first),
         best_score=jnp.full((), -jnp.inf, jnp.float32), pending=pending)
+
+
+def no_pending(config: CERLConfig, task):
+    """`CERLState.pending` before the first generation: a generation's worth of rows, none of them valid."""
+    rows = (config.pop_size + config.rollout_size) * episode_limit(config, task)
+    return (jax.tree.map(lambda x: jnp.zeros((rows,) + x.shape, x.dtype), example_transition(task)),
+            jnp.zeros((rows,), bool))
 
 
 def _concat(*trees):
@@ -160,10 +165,10 @@ def _owed_cycles(owed, config: CERLConfig):
     return jnp.floor(owed / config.policy_delay).astype(jnp.int32)
 
 
-def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_steps, keys, config: CERLConfig,
-                    networks: Networks, trained=None):
+def _portfolio_step(state: CERLState, buffer: replay.ReplayBuffer, episodes: rollout.Rollout, generation_steps,
+                    keys, config: CERLConfig, networks: Networks, trained=None):
     """Algorithm 2's learner part: values and counts, the shared buffer, the updates, the next allocation.
-    `trained` (update_order="during_rollouts"): the learners, update info, cycles and the buffer they trained on;
+    `trained` (update_order="during_rollouts"): the learners, update info and cycles already trained on `buffer`;
     this generation's transitions are then returned as pending, for the next generation to insert."""
     k, b = config.pop_size, config.rollout_size
     train_key, alloc_key = keys
@@ -180,13 +185,12 @@ def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_step
     bad_rows = jnp.sum(valid & ~finite_rows)
     if config.drop_nonfinite_transitions:
         valid = valid & finite_rows
-    pending = None
     if trained is None:
-        buffer = replay.add(state.buffer, transitions, valid)
+        buffer, pending = replay.add(buffer, transitions, valid), None
         size = buffer.size
     else:  # inserted at the start of the next generation, so that XLA need not copy the buffer the updates read
-        buffer, pending = trained[3], (transitions, valid)
-        size = jnp.minimum(buffer.size + jnp.sum(valid, dtype=jnp.int32), buffer.capacity)
+        pending = (transitions, valid)
+        size = replay.size_after(buffer, valid)
     # As many updates per learner as env steps were taken, once the buffer holds enough batches.
     ready = size > config.min_buffer_size
     if trained is None:
@@ -195,7 +199,7 @@ def _portfolio_step(state: CERLState, episodes: rollout.Rollout, generation_step
         learners, info = portfolio.train(learners, buffer, train_key, cycles, networks, config)
         debt = owed - cycles * config.policy_delay
     else:  # this generation's steps are owed to the next one
-        info, cycles = trained[1:3]
+        info, cycles = trained[1:]
         debt = jnp.where(ready, state.update_debt - cycles * config.policy_delay
                          + generation_steps * config.updates_per_step, 0.0)
     # Recompute the allocation by UCB for the next generation.
@@ -227,7 +231,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
         waiting, waiting_valid = state.pending
         buffer = replay.add(buffer, waiting, waiting_valid & going)
         cycles = jnp.where(hold, 0, _owed_cycles(state.update_debt, config))
-        trained = (*portfolio.train(learners, buffer, k_train, cycles, networks, config), cycles, buffer)
+        trained = (*portfolio.train(learners, buffer, k_train, cycles, networks, config), cycles)
 
     # Evaluate the population (no noise) and run the b learner rollouts (noise sigma) together in one batch;
     # with concurrent_test the last champion and the learners' test episodes step in the same batch.
@@ -263,7 +267,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
                  buffer_size=jnp.zeros((), jnp.int32), pending=None)
     new_allocation = state.allocation
     if q:
-        learners, buffer, new_allocation, learn = _portfolio_step(state, episodes, generation_steps,
+        learners, buffer, new_allocation, learn = _portfolio_step(state, buffer, episodes, generation_steps,
                                                                   (k_train, k_alloc), config, networks, trained)
 
     gen = state.generation + 1

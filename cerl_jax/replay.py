@@ -67,8 +67,13 @@ def add(buffer: ReplayBuffer, transitions, mask) -> ReplayBuffer:
     return ReplayBuffer(
         data=jax.tree.map(write, buffer.data, transitions),
         position=(buffer.position + num_valid) % capacity,
-        size=jnp.minimum(buffer.size + num_valid, capacity),
+        size=size_after(buffer, mask),
     )
+
+
+def size_after(buffer: ReplayBuffer, mask) -> jax.Array:
+    """The buffer's size once the rows whose `mask` is True are added."""
+    return jnp.minimum(buffer.size + jnp.sum(mask, dtype=jnp.int32), buffer.capacity)
 
 
 def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int):
