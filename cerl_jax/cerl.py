@@ -120,7 +120,7 @@ def init(key, config: CERLConfig, task, hparams: Hyperparams | None = None, gamm
     if config.num_learners:
         learners = portfolio.init_portfolio(learner_key, networks, task.obs_size, config, gammas)
         buffer = replay.init(example_transition(task), config.buffer_capacity)
-    if config.num_learners and config.update_order == "during_rollouts":
+    if keeps_pending(config):
         pending = no_pending(config, task)
     return CERLState(
         population=pop, portfolio=learners, buffer=buffer,
@@ -129,6 +129,11 @@ def init(key, config: CERLConfig, task, hparams: Hyperparams | None = None, gamm
         generation=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
         update_debt=jnp.zeros((), jnp.float32), champion=first, best_actor=jax.tree.map(jnp.copy, first),
         best_score=jnp.full((), -jnp.inf, jnp.float32), pending=pending)
+
+
+def keeps_pending(config: CERLConfig) -> bool:
+    """Whether the state carries `pending` transitions: learners trained in the order "during_rollouts"."""
+    return bool(config.num_learners) and config.update_order == "during_rollouts"
 
 
 def no_pending(config: CERLConfig, task):
@@ -223,11 +228,12 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     # update_order="during_rollouts": the last generation's transitions enter the buffer, and the learners train
     # on it, for the updates owed, while the rollouts (independent of it: they use the learners' actors as they
     # were) run.
-    trained, waits = None, bool(q) and config.update_order == "during_rollouts"
+    trained, waits = None, keeps_pending(config)
     if waits != (state.pending is not None):
-        raise ValueError(f'update_order="{config.update_order}" needs a state made by cerl.init with that order: '
+        raise ValueError(f'update_order="{config.update_order}" needs a state made by cerl.init with this config: '
                          + ("this state lacks state.pending, where that order keeps a generation's transitions" if waits
-                            else 'this state holds state.pending, which only update_order="during_rollouts" uses'))
+                            else 'this state holds state.pending, which only update_order="during_rollouts" with '
+                                 'learners uses'))
     if waits:
         waiting, waiting_valid = state.pending
         buffer = replay.add(buffer, waiting, waiting_valid & going)
