@@ -14,7 +14,7 @@ import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PARTS = ("update", "kernels", "buffer", "scaling", "phases", "compile", "full")
+PARTS = ("update", "kernels", "buffer", "scaling", "phases", "compile", "physics", "full")
 CHILD_ENV = dict(os.environ)  # the measurements get the accelerator; this process only counts bytes, on the CPU
 os.environ["JAX_PLATFORMS"] = "cpu"
 # The compile part's XLA flags (added to any in XLA_FLAGS): fewer or no gemm autotuning runs, cuBLAS alone, the
@@ -23,6 +23,9 @@ PARALLEL_COMPILE = ("--xla_gpu_enable_llvm_module_compilation_parallelism=true "
                     f"--xla_gpu_force_compilation_parallelism={os.cpu_count()}")
 COMPILE_FLAGS = ("", "--xla_gpu_autotune_level=0", "--xla_gpu_enable_triton_gemm=false",
                  "--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false", PARALLEL_COMPILE)
+# The physics part's XLA flags: XLA's default command buffers, loops and conditionals recorded into CUDA graphs too
+# (the rollout loop's test of whether every episode has ended then stays on the device), and none.
+PHYSICS_FLAGS = ("", "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL", "--xla_gpu_enable_command_buffer=")
 
 
 def run_json(argv, log, timeout, xla_flags=""):
@@ -141,6 +144,13 @@ def main():
             res.get("error") or f"compile {res['compile_s']} s, then {res['env_steps_per_s']:,} env steps/s over "
                                 f"{res['env_steps']:,} env steps")
 
+    for flags in PHYSICS_FLAGS if "physics" in parts else ():
+        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--only", "physics", "--steps", 300], log, a.timeout,
+                          flags)
+        results.setdefault("physics", {})[flags or "default"] = res
+        row(f"Humanoid physics loop, 70 envs, traced step count, {flags or 'default flags'}",
+            res.get("error") or f"{res['per_iteration_ms']['physics']:.3f} ms per env step")
+
     if a.full_steps and "full" in parts:
         run_dir = out / f"humanoid-{a.full_steps}"
         res, wall = run_json([ROOT / "experiments" / "humanoid.py", "--seeds", "2018", "--total_steps", a.full_steps,
@@ -154,6 +164,7 @@ def main():
                                     f"{summary['members'][0]['final_champion_score']:.0f}")
 
     found = [r for r in results.values() if isinstance(r, dict)] + list(results.get("compile", {}).values())
+    found += list(results.get("physics", {}).values())
     results["device"] = next((r["device"] for r in found if "device" in r), "?")
     (out / "results.json").write_text(json.dumps(results, indent=1))
     print(f"\n| measurement ({results['device']}) | figure |\n| --- | --- |")

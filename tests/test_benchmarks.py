@@ -73,3 +73,13 @@ def test_overlap_loops_compute_what_each_part_computes_alone():
     both = jax.jit(loops["both_two_streams"][0])(*loops["both_two_streams"][1:])
     for a, b in zip(jax.tree.leaves(both), jax.tree.leaves((physics, updates))):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+
+
+def test_suite_physics_flags_are_accepted_by_xla(tmp_path):
+    script = tmp_path / "step.py"
+    script.write_text("import json, jax, jax.numpy as jnp\n"
+                      "n = jax.jit(lambda k: jax.lax.while_loop(lambda c: c[0] < k, lambda c: (c[0] + 1, c[1] * 2),"
+                      " (0, 1.0)))(3)\nprint(json.dumps(dict(value=float(n[1]))))")
+    for flags in suite.PHYSICS_FLAGS:  # XLA aborts the process on a flag or value it does not know
+        result, _ = suite.run_json([script], tmp_path / "log", 120, flags)
+        assert result == dict(value=8.0), (flags, result)
