@@ -26,6 +26,7 @@ COMPILE_FLAGS = ("", "--xla_gpu_autotune_level=0", "--xla_gpu_enable_triton_gemm
 # The physics part's XLA flags: XLA's default command buffers, loops and conditionals recorded into CUDA graphs too
 # (the rollout loop's test of whether every episode has ended then stays on the device), and none.
 PHYSICS_FLAGS = ("", "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL", "--xla_gpu_enable_command_buffer=")
+PHYSICS_ENVS = 70  # one seed's generation batch: 20 training and 50 test envs
 
 
 def run_json(argv, log, timeout, xla_flags=""):
@@ -145,10 +146,10 @@ def main():
                                 f"{res['env_steps']:,} env steps")
 
     for flags in PHYSICS_FLAGS if "physics" in parts else ():
-        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--only", "physics", "--steps", 300], log, a.timeout,
-                          flags)
+        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--only", "physics", "--envs", PHYSICS_ENVS,
+                           "--steps", 300], log, a.timeout, flags)
         results.setdefault("physics", {})[flags or "default"] = res
-        row(f"Humanoid physics loop, 70 envs, traced step count, {flags or 'default flags'}",
+        row(f"Humanoid physics loop, {PHYSICS_ENVS} envs, traced step count, {flags or 'default flags'}",
             res.get("error") or f"{res['per_iteration_ms']['physics']:.3f} ms per env step")
 
     if a.full_steps and "full" in parts:
@@ -163,8 +164,8 @@ def main():
                                     f"{summary['env_steps_per_s']:,.0f} env steps/s, final champion "
                                     f"{summary['members'][0]['final_champion_score']:.0f}")
 
-    found = [r for r in results.values() if isinstance(r, dict)] + list(results.get("compile", {}).values())
-    found += list(results.get("physics", {}).values())
+    found = [r for r in results.values() if isinstance(r, dict)]
+    found += [r for part in ("compile", "physics") for r in results.get(part, {}).values()]  # results per flag
     results["device"] = next((r["device"] for r in found if "device" in r), "?")
     (out / "results.json").write_text(json.dumps(results, indent=1))
     print(f"\n| measurement ({results['device']}) | figure |\n| --- | --- |")
