@@ -1,6 +1,8 @@
 """Wall-clock of CERL generations on a real task with the paper's settings: compile time and env steps/s.
 
-XLA_FLAGS in the environment apply; no compiled program is loaded from or kept in a cache."""
+XLA_FLAGS in the environment apply; no compiled program is loaded from or kept in a cache. By default the
+programs are built as `experiments/` builds them (the episodes' start states drawn by a second program,
+compiled beside the generations in another thread); `--resets inside` compiles the resets into one program."""
 import argparse
 import json
 import time
@@ -8,7 +10,7 @@ import time
 import jax
 
 import envs
-from cerl_jax import sweep
+from cerl_jax import experiment, sweep
 from cerl_jax.config import CERLConfig
 
 
@@ -19,15 +21,20 @@ def main():
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--steps", type=int, default=100_000, help="env-step budget of the timed part")
     p.add_argument("--generations_per_call", type=int, default=1)
+    p.add_argument("--resets", choices=("apart", "inside"), default="apart",
+                   help="start states drawn by a second program (as the experiments do) or inside the generation")
     a = p.parse_args()
     task = envs.make(a.task, a.backend)
     config = CERLConfig()
     members = sweep.grid(config, list(range(a.seeds)))
     states = sweep.init(config, task, members)
-    t0 = time.time()
-    run = jax.jit(lambda s: sweep.run(s, config, task, a.generations_per_call), donate_argnums=0)
-    run = run.lower(states).compile()
-    compile_s = time.time() - t0  # tracing, lowering and XLA's compile
+    t0 = time.time()  # tracing, lowering and XLA's compile
+    if a.resets == "apart":
+        run, _ = experiment.compile_generations(config, task, a.generations_per_call, None, states)
+    else:
+        run = jax.jit(lambda s: sweep.run(s, config, task, a.generations_per_call), donate_argnums=0)
+        run = run.lower(states).compile()
+    compile_s = time.time() - t0
     states, m = run(states)
     jax.block_until_ready(m)
     rows, t = [], time.time()
@@ -40,7 +47,7 @@ def main():
             print(json.dumps(rows[-1]), flush=True)
     dt = time.time() - t
     steps = int(states.env_steps.min())
-    print(json.dumps(dict(task=a.task, seeds=a.seeds, device=jax.devices()[0].device_kind, compile_s=round(compile_s, 1),
+    print(json.dumps(dict(task=a.task, seeds=a.seeds, resets=a.resets, device=jax.devices()[0].device_kind, compile_s=round(compile_s, 1),
                           wall_s=round(dt, 1), env_steps=steps, env_steps_per_s=round(steps / dt),
                           generations=rows[-1]["gen"], final_champion=rows[-1]["champ"])))
 

@@ -138,10 +138,13 @@ def main():
         if "error" in res:
             row("late Humanoid generation, phases", res["error"])
 
-    for flags in COMPILE_FLAGS if "compile" in parts else ():
-        res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--steps", a.compile_steps], log, a.timeout, flags)
-        results.setdefault("compile", {})[flags or "default"] = res
-        row(f"Humanoid CERL generation compiled with {flags or 'default flags'}",
+    # Each flag with the resets drawn apart, as the experiments do, then the default with the resets compiled in.
+    for flags, resets in [(f, "apart") for f in COMPILE_FLAGS] + [("", "inside")] if "compile" in parts else ():
+        res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--steps", a.compile_steps, "--resets", resets],
+                          log, a.timeout, flags)
+        label = (flags or "default") + (", resets inside" if resets == "inside" else "")
+        results.setdefault("compile", {})[label] = res
+        row(f"Humanoid CERL generation compiled with {label if flags else label.replace('default', 'default flags')}",
             res.get("error") or f"compile {res['compile_s']} s, then {res['env_steps_per_s']:,} env steps/s over "
                                 f"{res['env_steps']:,} env steps")
 

@@ -100,6 +100,23 @@ def episode_limit(config: CERLConfig, task) -> int:
     return min(task.max_episode_steps, config.max_episode_steps)
 
 
+def batch_size(config: CERLConfig) -> int:
+    """Envs in a generation's rollout batch: k evaluations, b learner rollouts and, with concurrent_test, the test
+    episodes of the champion and of each learner."""
+    tested = (1 if config.pop_size else 0) + config.num_learners
+    return config.pop_size + config.rollout_size + (tested * config.test_episodes if config.concurrent_test else 0)
+
+
+def next_starts(state: CERLState, config: CERLConfig, task, num_generations: int = 1):
+    """The rollout batch's start states of each of the next `num_generations` generations, stacked, as
+    `generation` draws them; passed to it, they keep the reset's physics out of its compiled program."""
+    def draw(key, _):
+        keys = jax.random.split(key, 6)  # as in `generation`: the next state's key, then the rollouts' key
+        return keys[0], rollout.episode_starts(task, keys[1], batch_size(config))
+
+    return jax.lax.scan(draw, state.key, None, length=num_generations)[1]
+
+
 def example_transition(task) -> replay.Transition:
     obs = jnp.zeros((task.obs_size,), jnp.float32)
     return replay.Transition(obs, jnp.zeros((task.action_size,), jnp.float32), jnp.zeros((), jnp.float32), obs,
@@ -215,10 +232,10 @@ def _portfolio_step(state: CERLState, buffer: replay.ReplayBuffer, episodes: rol
         slot_scores=slot_scores, buffer_size=size, pending=pending)
 
 
-def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[CERLState, Metrics]:
+def generation(state: CERLState, config: CERLConfig, task, hold=False, starts=None) -> tuple[CERLState, Metrics]:
     """One generation of Algorithm 2, jit-compilable; `config` and `task` are static. With `hold` True (a traced
     flag: a sweep member past its budget) no env steps and the state stays as it was; its metrics repeat the
-    generation number."""
+    generation number. `starts` (one generation of `next_starts`) replaces the rollout batch's reset."""
     networks = task_networks(task, config)
     k, q, b, n_test = config.pop_size, config.num_learners, config.rollout_size, config.test_episodes
     key, k_roll, k_evo, k_train, k_alloc, k_test = jax.random.split(state.key, 6)
@@ -254,7 +271,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
         noise = jnp.concatenate([noise, jnp.zeros(n_tested * n_test)])
         active = jnp.concatenate([active, jnp.full(n_tested * n_test, testing)])
     episodes = rollout.run_episodes(task, networks, actors, k_roll, noise, collect=(k + b) if q else False,
-                                    max_steps=episode_limit(config, task), active=active)
+                                    max_steps=episode_limit(config, task), active=active, starts=starts)
     fitness = episodes.returns[:k]
     generation_steps = jnp.sum(episodes.lengths[:k + b])
     if config.concurrent_test:
@@ -331,6 +348,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False) -> tuple[
     return new_state, metrics
 
 
-def run(state: CERLState, config: CERLConfig, task, num_generations: int):
-    """`num_generations` generations in one compiled scan; metrics stacked along a leading axis."""
-    return jax.lax.scan(lambda s, _: generation(s, config, task), state, None, length=num_generations)
+def run(state: CERLState, config: CERLConfig, task, num_generations: int, starts=None):
+    """`num_generations` generations in one compiled scan; metrics stacked along a leading axis. `starts`: the
+    generations' `next_starts`, or None to reset inside."""
+    return jax.lax.scan(lambda s, x: generation(s, config, task, starts=x), state, starts, length=num_generations)

@@ -69,9 +69,22 @@ def barrier(name: str):
         multihost_utils.sync_global_devices(name)
 
 
+def start_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
+    """Placement of `sweep.next_starts` (generations, members, ...): split by member like the states."""
+    return NamedSharding(mesh, PartitionSpec(None, AXIS))
+
+
+def start_program(config: CERLConfig, task, num_generations: int, mesh: jax.sharding.Mesh):
+    """A jitted `sweep.next_starts` where each device draws the start states of its own members."""
+    local = jax.shard_map(lambda s: sweep.next_starts(s, config, task, num_generations), mesh=mesh,
+                          in_specs=PartitionSpec(AXIS), out_specs=PartitionSpec(None, AXIS), check_vma=False)
+    return jax.jit(local)
+
+
 def run_program(config: CERLConfig, task, num_generations: int, mesh: jax.sharding.Mesh, budget: int | None = None):
-    """A jitted `sweep.run` where each device advances its own members; no communication between devices."""
-    spec = PartitionSpec(AXIS)
-    local = jax.shard_map(lambda s: sweep.run(s, config, task, num_generations, budget), mesh=mesh,
-                          in_specs=spec, out_specs=(spec, PartitionSpec(None, AXIS)), check_vma=False)
+    """A jitted `sweep.run` from the states and the `start_program` start states, where each device advances its
+    own members; no communication between devices."""
+    spec, by_member = PartitionSpec(AXIS), PartitionSpec(None, AXIS)
+    local = jax.shard_map(lambda s, x: sweep.run(s, config, task, num_generations, budget, x), mesh=mesh,
+                          in_specs=(spec, by_member), out_specs=(spec, by_member), check_vma=False)
     return jax.jit(local, donate_argnums=0)

@@ -1,6 +1,7 @@
 """Experiment runner: checks a command line into a plan, then runs it (or resumes it) to its budget."""
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import datetime
 import functools
@@ -276,18 +277,28 @@ def _last_tested(scores, previous: list) -> list:
     return latest
 
 
-def _compile(config: CERLConfig, task, generations: int, budget: int, states, mesh=None):
+def compile_generations(config: CERLConfig, task, generations: int, budget: int, states, mesh=None):
     """The compiled, state-donating call of `generations` generations of every member (each holding once it
-    has `budget` env steps), and its compile time; with a mesh, each device advances its own members."""
+    has `budget` env steps), and its compile time; with a mesh, each device advances its own members. The
+    episodes' start states come from a second program, compiled beside it in another thread, so that the
+    resets' physics is not compiled into the larger one."""
     key = (config, task, generations, budget, jax.tree.structure(states),
            tuple((x.shape, x.dtype) for x in jax.tree.leaves(states)), mesh)
     if key not in _PROGRAMS:
         start = time.perf_counter()
         if mesh is None:
-            step = jax.jit(lambda s: sweep.run(s, config, task, generations, budget), donate_argnums=0)
+            draw = jax.jit(lambda s: sweep.next_starts(s, config, task, generations))
+            step = jax.jit(lambda s, x: sweep.run(s, config, task, generations, budget, x), donate_argnums=0)
         else:
+            draw = distribute.start_program(config, task, generations, mesh)
             step = distribute.run_program(config, task, generations, mesh, budget)
-        _PROGRAMS[key] = step.lower(states).compile(), time.perf_counter() - start
+        drawing = draw.lower(states)
+        placed = _placement(mesh) if mesh is None else distribute.start_sharding(mesh)
+        starts = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=placed), drawing.out_info)
+        running = step.lower(states, starts)
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            draw, step = pool.map(lambda lowered: lowered.compile(), (drawing, running))
+        _PROGRAMS[key] = (lambda s: step(s, draw(s))), time.perf_counter() - start
     return _PROGRAMS[key]
 
 
@@ -346,7 +357,8 @@ def execute(plan: Plan) -> dict:
     try:
         while steps.min() < plan.total_steps:
             if program is None:
-                program, compile_s = _compile(config, task, plan.generations_per_call, plan.total_steps, states, mesh)
+                program, compile_s = compile_generations(config, task, plan.generations_per_call, plan.total_steps,
+                                                         states, mesh)
                 if primary:
                     print(f"compiled {plan.generations_per_call} generation(s) x {len(members)} member(s) "
                           f"in {compile_s:.1f}s", flush=True)

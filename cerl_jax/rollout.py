@@ -28,21 +28,30 @@ class Rollout:
         return flat, self.valid.reshape(-1)
 
 
+def episode_starts(task, key, num_envs: int):
+    """The start states `run_episodes` draws from `key` for a batch of `num_envs` episodes."""
+    reset_key, _ = jax.random.split(key)
+    return jax.vmap(task.reset)(jax.random.split(reset_key, num_envs))
+
+
 def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool | int = True,
-                 max_steps: int | None = None, active=True) -> Rollout:
+                 max_steps: int | None = None, active=True, starts=None) -> Rollout:
     """One episode for each of the N stacked `actors`, with Gaussian action noise of std `noise_std` (N,).
 
     Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination,
     on a non-finite step or after `max_steps` (default `task.max_episode_steps`: truncation); the loop stops
     once every episode has ended. `collect` records the transitions of every env (True), of none (False) or
     of the first `collect`. Envs whose `active` flag (scalar or (N,)) is False take no step (return and length 0).
+    `starts` (from `episode_starts` with the same key) skips the reset, so that it can be compiled apart.
     """
     num_envs = jax.tree.leaves(actors)[0].shape[0]
     num_record = num_envs if collect is True else int(collect)
     collect = num_record > 0
     max_steps = task.max_episode_steps if max_steps is None else max_steps
-    reset_key, noise_key = jax.random.split(key)
-    env_state = jax.vmap(task.reset)(jax.random.split(reset_key, num_envs))
+    _, noise_key = jax.random.split(key)
+    if starts is not None and jax.tree.leaves(starts)[0].shape[0] != num_envs:
+        raise ValueError(f"starts hold {jax.tree.leaves(starts)[0].shape[0]} start states for {num_envs} actors")
+    env_state = episode_starts(task, key, num_envs) if starts is None else starts
     noise_std = jnp.broadcast_to(jnp.asarray(noise_std, jnp.float32), (num_envs,))
     policy = jax.vmap(networks.act)
 

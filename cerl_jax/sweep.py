@@ -47,15 +47,22 @@ def init(config: CERLConfig, task, members: Sequence[Mapping]) -> cerl.CERLState
     return jax.jit(jax.vmap(lambda k, h, g: cerl.init(k, config, task, h, g)))(keys, stacked, gammas)
 
 
-def generation(states: cerl.CERLState, config: CERLConfig, task, budget=None):
-    """One generation of every sweep member; with `budget`, members that have taken that many env steps hold."""
+def generation(states: cerl.CERLState, config: CERLConfig, task, budget=None, starts=None):
+    """One generation of every sweep member; with `budget`, members that have taken that many env steps hold.
+    `starts`: the members' start states of this generation (from `next_starts`), or None to reset inside."""
     held = (lambda s: False) if budget is None else (lambda s: s.env_steps >= budget)
-    return jax.vmap(lambda s: cerl.generation(s, config, task, hold=held(s)))(states)
+    return jax.vmap(lambda s, x: cerl.generation(s, config, task, hold=held(s), starts=x))(states, starts)
 
 
-def run(states: cerl.CERLState, config: CERLConfig, task, num_generations: int, budget=None):
+def next_starts(states: cerl.CERLState, config: CERLConfig, task, num_generations: int = 1):
+    """`cerl.next_starts` of every member, shaped (generations, members, envs, ...) as `run` takes them."""
+    return jax.vmap(lambda s: cerl.next_starts(s, config, task, num_generations), out_axes=1)(states)
+
+
+def run(states: cerl.CERLState, config: CERLConfig, task, num_generations: int, budget=None, starts=None):
     """`num_generations` generations of every member in one program; metrics shaped (generations, members, ...).
 
     With `budget` (env steps, may be traced) a member stops where it reaches it: the members step in lockstep,
-    and one that got there first holds its state while the others catch up."""
-    return jax.lax.scan(lambda s, _: generation(s, config, task, budget), states, None, length=num_generations)
+    and one that got there first holds its state while the others catch up. `starts` (from `next_starts`) keeps
+    the episodes' resets out of this program; None resets inside."""
+    return jax.lax.scan(lambda s, x: generation(s, config, task, budget, x), states, starts, length=num_generations)

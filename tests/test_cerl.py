@@ -241,6 +241,23 @@ def test_sweep_members_hold_once_they_reach_the_budget():
     assert leaves_equal(jax.tree.map(lambda x: x[0], held), jax.tree.map(lambda x: x[0], free))
 
 
+@pytest.mark.parametrize("algorithm", ["cerl", "cerl_sequential_test", "td3", "ea"])
+def test_start_states_drawn_apart_give_the_same_generations(algorithm):
+    config = {"cerl": CONFIG, "cerl_sequential_test": CONFIG.replace(concurrent_test=False)}.get(algorithm)
+    config = config or baselines.configure(algorithm, CONFIG)
+    states = sweep.init(config, TASK, sweep.grid(config, seeds=[5, 6]))
+    states = states.replace(env_steps=jnp.array([0, 150], jnp.int32))  # member 1 holds after a generation or two
+    inside = jax.jit(lambda s: sweep.run(s, config, TASK, 3, 160))(states)
+    starts = jax.jit(lambda s: sweep.next_starts(s, config, TASK, 3))(states)
+    assert jax.tree.leaves(starts)[0].shape[:3] == (3, 2, cerl.batch_size(config))
+    apart = jax.jit(lambda s, x: sweep.run(s, config, TASK, 3, 160, x))(states, starts)
+    for a, b in zip(jax.tree.leaves(inside), jax.tree.leaves(apart)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="start states"):
+        one = jax.tree.map(lambda x: x[0, 0, :2], starts)
+        cerl.generation(jax.tree.map(lambda x: x[0], states), config, TASK, starts=one)
+
+
 def test_sweep_rejects_shape_changing_or_invalid_values():
     with pytest.raises(ValueError, match="pop_size"):
         sweep.grid(CONFIG, [0], {"pop_size": [4, 6]})

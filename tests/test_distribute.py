@@ -13,7 +13,9 @@ def test_sharded_sweep_equals_single_device_sweep():
     mesh = distribute.member_mesh()
     states = distribute.shard(sweep.init(CONFIG, TASK, members), mesh)
     assert len(states.env_steps.sharding.device_set) == 4
-    spread, spread_metrics = distribute.run_program(CONFIG, TASK, 2, mesh)(states)
+    starts = distribute.start_program(CONFIG, TASK, 2, mesh)(states)
+    assert starts.obs.sharding.is_equivalent_to(distribute.start_sharding(mesh), starts.obs.ndim)
+    spread, spread_metrics = distribute.run_program(CONFIG, TASK, 2, mesh)(states, starts)
     assert len(spread_metrics.env_steps.sharding.device_set) == 4
     for a, b in zip(jax.tree.leaves((single, single_metrics)), jax.tree.leaves((spread, spread_metrics))):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

@@ -167,7 +167,7 @@ def nothing_compiles(monkeypatch):
     def refuse(*args):
         raise AssertionError("reached compiling or running: the usage error should have come first")
 
-    for name in ("execute", "_compile", "_restore_target", "_initial_states"):
+    for name in ("execute", "compile_generations", "_restore_target", "_initial_states"):
         monkeypatch.setattr(experiment, name, refuse)
 
 
