@@ -47,7 +47,8 @@ def main():
             print(json.dumps(rows[-1]), flush=True)
     dt = time.time() - t
     steps = int(states.env_steps.min())
-    print(json.dumps(dict(task=a.task, seeds=a.seeds, resets=a.resets, device=jax.devices()[0].device_kind, compile_s=round(compile_s, 1),
+    print(json.dumps(dict(task=a.task, seeds=a.seeds, resets=a.resets, device=jax.devices()[0].device_kind,
+                          compile_s=round(compile_s, 1),
                           wall_s=round(dt, 1), env_steps=steps, env_steps_per_s=round(steps / dt),
                           generations=rows[-1]["gen"], final_champion=rows[-1]["champ"])))
 

@@ -142,9 +142,9 @@ def main():
     for flags, resets in [(f, "apart") for f in COMPILE_FLAGS] + [("", "inside")] if "compile" in parts else ():
         res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--steps", a.compile_steps, "--resets", resets],
                           log, a.timeout, flags)
-        label = (flags or "default") + (", resets inside" if resets == "inside" else "")
-        results.setdefault("compile", {})[label] = res
-        row(f"Humanoid CERL generation compiled with {label if flags else label.replace('default', 'default flags')}",
+        inside = ", resets inside" if resets == "inside" else ""
+        results.setdefault("compile", {})[(flags or "default") + inside] = res
+        row(f"Humanoid CERL generation compiled with {flags or 'default flags'}{inside}",
             res.get("error") or f"compile {res['compile_s']} s, then {res['env_steps_per_s']:,} env steps/s over "
                                 f"{res['env_steps']:,} env steps")
 

@@ -107,12 +107,18 @@ def batch_size(config: CERLConfig) -> int:
     return config.pop_size + config.rollout_size + (tested * config.test_episodes if config.concurrent_test else 0)
 
 
+def _generation_keys(key):
+    """A generation's keys from its state's: the next state's, then those of the rollouts, evolution, training,
+    allocation and tests."""
+    return jax.random.split(key, 6)
+
+
 def next_starts(state: CERLState, config: CERLConfig, task, num_generations: int = 1):
     """The rollout batch's start states of each of the next `num_generations` generations, stacked, as
     `generation` draws them; passed to it, they keep the reset's physics out of its compiled program."""
     def draw(key, _):
-        keys = jax.random.split(key, 6)  # as in `generation`: the next state's key, then the rollouts' key
-        return keys[0], rollout.episode_starts(task, keys[1], batch_size(config))
+        next_key, k_roll = _generation_keys(key)[:2]
+        return next_key, rollout.episode_starts(task, k_roll, batch_size(config))
 
     return jax.lax.scan(draw, state.key, None, length=num_generations)[1]
 
@@ -238,7 +244,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False, starts=No
     generation number. `starts` (one generation of `next_starts`) replaces the rollout batch's reset."""
     networks = task_networks(task, config)
     k, q, b, n_test = config.pop_size, config.num_learners, config.rollout_size, config.test_episodes
-    key, k_roll, k_evo, k_train, k_alloc, k_test = jax.random.split(state.key, 6)
+    key, k_roll, k_evo, k_train, k_alloc, k_test = _generation_keys(state.key)
     learners, pop, buffer = state.portfolio, state.population, state.buffer
 
     going = jnp.logical_not(hold)

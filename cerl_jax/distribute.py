@@ -12,6 +12,8 @@ from cerl_jax import sweep
 from cerl_jax.config import CERLConfig
 
 AXIS = "members"
+BY_MEMBER = PartitionSpec(AXIS)  # stacked states: the leading member axis split over the devices
+BY_MEMBER_PER_GENERATION = PartitionSpec(None, AXIS)  # metrics and start states, (generations, members, ...)
 
 
 def initialize(coordinator: str, num_processes: int, process_id: int):
@@ -46,7 +48,7 @@ def check_divisible(num_members: int, mesh: jax.sharding.Mesh):
 
 def member_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
     """Stacked states' placement: the leading member axis split over the mesh's devices."""
-    return NamedSharding(mesh, PartitionSpec(AXIS))
+    return NamedSharding(mesh, BY_MEMBER)
 
 
 def shard(states, mesh: jax.sharding.Mesh):
@@ -71,20 +73,20 @@ def barrier(name: str):
 
 def start_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
     """Placement of `sweep.next_starts` (generations, members, ...): split by member like the states."""
-    return NamedSharding(mesh, PartitionSpec(None, AXIS))
+    return NamedSharding(mesh, BY_MEMBER_PER_GENERATION)
 
 
 def start_program(config: CERLConfig, task, num_generations: int, mesh: jax.sharding.Mesh):
     """A jitted `sweep.next_starts` where each device draws the start states of its own members."""
     local = jax.shard_map(lambda s: sweep.next_starts(s, config, task, num_generations), mesh=mesh,
-                          in_specs=PartitionSpec(AXIS), out_specs=PartitionSpec(None, AXIS), check_vma=False)
+                          in_specs=BY_MEMBER, out_specs=BY_MEMBER_PER_GENERATION, check_vma=False)
     return jax.jit(local)
 
 
 def run_program(config: CERLConfig, task, num_generations: int, mesh: jax.sharding.Mesh, budget: int | None = None):
     """A jitted `sweep.run` from the states and the `start_program` start states, where each device advances its
     own members; no communication between devices."""
-    spec, by_member = PartitionSpec(AXIS), PartitionSpec(None, AXIS)
     local = jax.shard_map(lambda s, x: sweep.run(s, config, task, num_generations, budget, x), mesh=mesh,
-                          in_specs=(spec, by_member), out_specs=(spec, by_member), check_vma=False)
+                          in_specs=(BY_MEMBER, BY_MEMBER_PER_GENERATION),
+                          out_specs=(BY_MEMBER, BY_MEMBER_PER_GENERATION), check_vma=False)
     return jax.jit(local, donate_argnums=0)

@@ -293,7 +293,7 @@ def compile_generations(config: CERLConfig, task, generations: int, budget: int,
             draw = distribute.start_program(config, task, generations, mesh)
             step = distribute.run_program(config, task, generations, mesh, budget)
         drawing = draw.lower(states)
-        placed = _placement(mesh) if mesh is None else distribute.start_sharding(mesh)
+        placed = _placement(None) if mesh is None else distribute.start_sharding(mesh)
         starts = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=placed), drawing.out_info)
         running = step.lower(states, starts)
         with concurrent.futures.ThreadPoolExecutor(2) as pool:

@@ -49,8 +49,9 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
     collect = num_record > 0
     max_steps = task.max_episode_steps if max_steps is None else max_steps
     _, noise_key = jax.random.split(key)
-    if starts is not None and jax.tree.leaves(starts)[0].shape[0] != num_envs:
-        raise ValueError(f"starts hold {jax.tree.leaves(starts)[0].shape[0]} start states for {num_envs} actors")
+    drawn = None if starts is None else jax.tree.leaves(starts)[0].shape[0]
+    if drawn not in (None, num_envs):
+        raise ValueError(f"starts hold {drawn} start states for {num_envs} actors")
     env_state = episode_starts(task, key, num_envs) if starts is None else starts
     noise_std = jnp.broadcast_to(jnp.asarray(noise_std, jnp.float32), (num_envs,))
     policy = jax.vmap(networks.act)
