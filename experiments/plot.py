@@ -1,5 +1,5 @@
-"""Champion score against env steps or wall-clock (mean and 95% CI over seeds, one curve per run folder) and
-allocation table."""
+"""Champion score against env steps or wall-clock (mean and 95% CI over seeds, one curve per run folder), the
+score table (mean and 95% CI at given env steps and over the last tested generations) and allocation table."""
 import argparse
 import csv
 import json
@@ -22,12 +22,17 @@ def x_column(metric: str) -> str:
     return "champion_steps" if metric == "champion_score" or metric.startswith("learner_test") else "env_steps"
 
 
-def rows_by_member(run_dir: pathlib.Path) -> dict:
-    """{member: its metrics.csv rows in generation order} of one run folder."""
+def rows_by_member(run_dir: pathlib.Path, until: float | None = None) -> dict:
+    """{member: its metrics.csv rows in generation order} of one run folder; with `until`, each member's rows up
+    to its first generation at or past `until` env steps (for members that ran on past a budget)."""
     members = {}
     with open(run_dir / "metrics.csv", newline="") as file:
         for row in csv.DictReader(file):
             members.setdefault(int(row["member"]), []).append(row)
+    if until is not None:
+        for member, rows in members.items():
+            past = [i for i, row in enumerate(rows) if float(row["env_steps"]) >= until]
+            members[member] = rows[:past[0] + 1] if past else rows
     return members
 
 
@@ -56,14 +61,14 @@ def run_label(record: dict) -> str:
     return record["algo"]
 
 
-def load_curves(run_dir: pathlib.Path, metric: str, against: str = "steps"):
+def load_curves(run_dir: pathlib.Path, metric: str, against: str = "steps", until: float | None = None):
     """{label: [(x, values) per seed]} of one run folder, x in env steps or (`against="time"`) seconds;
-    sweep values join the algo in the label."""
+    sweep values join the algo in the label; `until` as in `rows_by_member`."""
     record = json.loads((run_dir / "config.json").read_text())
     swept = list(record.get("sweep", {}))
     x, curves = x_column(metric), {}
     elapsed = elapsed_by_generation(run_dir) if against == "time" else None
-    for rows in rows_by_member(run_dir).values():
+    for rows in rows_by_member(run_dir, until).values():
         label = " ".join([run_label(record), *(f"{n}={rows[0][n]}" for n in swept)])
         values = np.array([float(r[metric]) for r in rows])
         if elapsed is None:
@@ -75,16 +80,21 @@ def load_curves(run_dir: pathlib.Path, metric: str, against: str = "steps"):
     return curves
 
 
+def ci_95(values):
+    """Mean and 95% CI half-width (Student t) over the first axis: the seeds; half-width 0 for one seed."""
+    values = np.asarray(values, dtype=float)
+    n = len(values)
+    if n < 2:
+        return values.mean(0), np.zeros_like(values[0])
+    t = T_95[n - 2] if n - 1 <= len(T_95) else 1.96
+    return values.mean(0), t * values.std(0, ddof=1) / np.sqrt(n)
+
+
 def mean_ci(curves, num_points: int = 200):
     """Common env-step grid, mean and 95% CI half-width of the seeds' curves interpolated onto it."""
     low, high = max(x[0] for x, _ in curves), min(x[-1] for x, _ in curves)
     grid = np.linspace(low, high, num_points) if high > low else np.array([low])
-    values = np.stack([np.interp(grid, x, y) for x, y in curves])
-    n = len(curves)
-    if n < 2:
-        return grid, values[0], np.zeros_like(grid)
-    t = T_95[n - 2] if n - 1 <= len(T_95) else 1.96
-    return grid, values.mean(0), t * values.std(0, ddof=1) / np.sqrt(n)
+    return (grid, *ci_95(np.stack([np.interp(grid, x, y) for x, y in curves])))
 
 
 def check_poolable(run_dirs):
@@ -137,21 +147,27 @@ def metric_name(metric: str, record: dict) -> str:
     return metric.replace("_", " ")
 
 
-def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "steps", pool: bool = False):
-    """Draws every run folder's curves of each comma-separated `metric` into `out`; a label shared by several
-    folders gets the folder's name, unless `pool` joins the seeds of same-labelled folders into one curve."""
+def named_curves(run_dirs, metric: str, against: str = "steps", pool: bool = False, until: float | None = None):
+    """[(name, curves)] of every run folder's labels; a label shared by several folders gets the folder's name,
+    unless `pool` joins the seeds of same-labelled folders into one curve."""
+    runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric, against, until)) for d in run_dirs]
+    if pool:
+        return pooled(runs)
+    labels = [label for _, curves in runs for label in curves]
+    return [(f"{label} ({run_dir.name})" if labels.count(label) > 1 else label, curves)
+            for run_dir, curves_by_label in runs for label, curves in curves_by_label.items()]
+
+
+def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "steps", pool: bool = False,
+         until: float | None = None):
+    """Draws every run folder's curves of each comma-separated `metric` into `out` (curves named as in
+    `named_curves`)."""
     metrics = metric.split(",")
     records = {pathlib.Path(d): json.loads((pathlib.Path(d) / "config.json").read_text()) for d in run_dirs}
     tasks = sorted({record["task"] for record in records.values()})
     figure, axis = plt.subplots(figsize=(7, 4.5))
     for column in metrics:
-        runs = [(d, load_curves(d, column, against)) for d in records]
-        labels = [label for _, curves in runs for label in curves]
-        if pool:
-            named = pooled(runs)
-        else:
-            named = [(f"{label} ({run_dir.name})" if labels.count(label) > 1 else label, curves)
-                     for run_dir, curves_by_label in runs for label, curves in curves_by_label.items()]
+        named = named_curves(records, column, against, pool, until)
         suffix = f": {metric_name(column, next(iter(records.values())))}" if len(metrics) > 1 else ""
         for name, curves in named:
             grid, mean, half = mean_ci(curves)
@@ -167,11 +183,41 @@ def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "ste
     plt.close(figure)
 
 
-def allocation_rates(run_dir: pathlib.Path):
-    """{gammas: per-seed cumulative allocation rates}: each learner's share of all rollouts at the run's end,
-    the members grouped by their learners' gammas (one group unless the gammas were swept)."""
+def steps_label(steps: float) -> str:
+    """1000000 -> '1M', 250000 -> '250k', 1500000 -> '1.5M'."""
+    for size, suffix in ((1e6, "M"), (1e3, "k")):
+        if steps >= size:
+            return f"{steps / size:g}{suffix}"
+    return f"{steps:g}"
+
+
+def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", pool: bool = False,
+                until: float | None = None) -> str:
+    """Markdown table: per curve, the mean +- 95% CI over seeds of `metric` interpolated at each env-step count
+    of `at` (n/a past a seed's last tested generation), and of each seed's mean over its last `last` tested
+    generations."""
+    lines = [f"| {metric.replace('_', ' ')} (mean +- 95% CI over seeds) | "
+             + " | ".join(steps_label(a) for a in at) + f" | last {last} tested generations |",
+             "| --- |" + " --- |" * (len(at) + 1)]
+    cell = lambda m, h, n: f"{m:,.0f}" + (f" +- {h:,.0f}" if n > 1 else "")  # noqa: E731
+    for name, curves in named_curves(run_dirs, metric, "steps", pool, until):
+        cells = []
+        for a in at:
+            if any(len(x) == 0 or a < x[0] or a > x[-1] for x, _ in curves):
+                cells.append("n/a")
+            else:
+                cells.append(cell(*ci_95([np.interp(a, x, y) for x, y in curves]), len(curves)))
+        cells.append(cell(*ci_95([y[-last:].mean() for _, y in curves]), len(curves)))
+        lines.append(f"| {name}, {len(curves)} seed(s) | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def allocation_rates(run_dir: pathlib.Path, until: float | None = None):
+    """{gammas: per-seed cumulative allocation rates}: each learner's share of all rollouts at the run's end
+    (or at `until`, as in `rows_by_member`), the members grouped by their learners' gammas (one group unless the
+    gammas were swept)."""
     record = json.loads((run_dir / "config.json").read_text())
-    groups, rows = {}, rows_by_member(run_dir)
+    groups, rows = {}, rows_by_member(run_dir, until)
     for index, member in enumerate(record["members"]):
         gammas = tuple(member.get("gammas", record["config"]["gammas"]))
         counts = np.array([float(rows[index][-1][f"learner_count_{i}"]) for i in range(len(gammas))])
@@ -179,7 +225,7 @@ def allocation_rates(run_dir: pathlib.Path):
     return {gammas: np.array(rates) for gammas, rates in groups.items()}
 
 
-def allocation_table(run_dirs, pool: bool = False) -> str:
+def allocation_table(run_dirs, pool: bool = False, until: float | None = None) -> str:
     """Markdown table (the paper's Table 1): mean +- std over seeds of each learner's cumulative share; with
     `pool`, one row per task and algorithm over all its folders. Columns name the gammas when every row has the
     same; otherwise they are learner indices and each row names its gammas."""
@@ -196,7 +242,7 @@ def allocation_table(run_dirs, pool: bool = False) -> str:
     for folders in groups:
         joined = {}
         for run_dir in folders:
-            for gammas, rates in allocation_rates(run_dir).items():
+            for gammas, rates in allocation_rates(run_dir, until).items():
                 joined.setdefault(gammas, []).append(rates)
         task = json.loads((folders[0] / "config.json").read_text())["task"]
         rows += [(task, folders, g, np.concatenate(r)) for g, r in joined.items() if g]
@@ -213,6 +259,15 @@ def allocation_table(run_dirs, pool: bool = False) -> str:
     return "\n".join(lines) + "\n"
 
 
+def parse_steps(text: str) -> float:
+    """'250k' -> 250000.0, '1.5M' -> 1500000.0, '20000' -> 20000.0; ValueError otherwise or if not positive."""
+    scale = {"k": 1e3, "m": 1e6}.get(text[-1:].lower(), 1.0)
+    steps = float(text[:-1] if scale != 1.0 else text)
+    if not steps > 0:
+        raise ValueError(text)
+    return steps * scale
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders written by the experiments")
@@ -226,7 +281,28 @@ def main(argv=None):
     parser.add_argument("--pool", action="store_true",
                         help="join the seeds of run folders with the same algorithm and settings into one curve "
                              "(and one allocation row): for programs split over jobs by seed")
+    parser.add_argument("--score_table", metavar="FILE.md",
+                        help="also write each curve's mean +- 95%% CI at the --at env steps and over its last "
+                             "tested generations")
+    parser.add_argument("--at", metavar="STEPS,...",
+                        help="env steps of the score table's columns, e.g. 100k,250k,1M (default: 10, 25, 50 and "
+                             "75%% of the first folder's total_steps)")
+    parser.add_argument("--last", type=int, default=10,
+                        help="tested generations averaged in the score table's last column (default: %(default)s)")
+    parser.add_argument("--until", metavar="STEPS",
+                        help="each member's generations up to its first at or past STEPS env steps, e.g. 1M (for "
+                             "members that ran on past a budget)")
     args = parser.parse_args(argv)
+    try:
+        until = parse_steps(args.until) if args.until else None
+    except ValueError:
+        parser.error(f"--until {args.until}: not a positive env-step count (e.g. 1000000, 250k, 1.5M)")
+    try:
+        at = [parse_steps(a) for a in args.at.split(",")] if args.at else None
+    except ValueError:
+        parser.error(f"--at {args.at}: not a comma-separated list of positive env-step counts (e.g. 100k,250k,1M)")
+    if args.last < 1:
+        parser.error(f"--last {args.last}: must be at least 1")
     for run_dir in args.run_dirs:
         path = pathlib.Path(run_dir) / "metrics.csv"
         if not path.exists():
@@ -236,14 +312,21 @@ def main(argv=None):
         unknown = [m for m in args.metric.split(",") if m not in columns]
         if unknown:
             parser.error(f"--metric {','.join(unknown)}: not a column of {path} (columns: {', '.join(columns)})")
-    if not (args.out or args.allocation_table):
-        parser.error("give --out FILE.png, --allocation_table FILE.md or both")
+    if not (args.out or args.allocation_table or args.score_table):
+        parser.error("give --out FILE.png, --allocation_table FILE.md, --score_table FILE.md or several")
     if args.out:
-        plot(args.run_dirs, args.out, args.metric, args.against, args.pool)
+        plot(args.run_dirs, args.out, args.metric, args.against, args.pool, until)
         print(f"wrote {args.out}")
     if args.allocation_table:
-        pathlib.Path(args.allocation_table).write_text(allocation_table(args.run_dirs, args.pool))
+        pathlib.Path(args.allocation_table).write_text(allocation_table(args.run_dirs, args.pool, until))
         print(f"wrote {args.allocation_table}")
+    if args.score_table:
+        if at is None:
+            total = json.loads((pathlib.Path(args.run_dirs[0]) / "config.json").read_text())["total_steps"]
+            at = [fraction * total for fraction in (0.1, 0.25, 0.5, 0.75)]
+        tables = [score_table(args.run_dirs, at, args.last, m, args.pool, until) for m in args.metric.split(",")]
+        pathlib.Path(args.score_table).write_text("\n".join(tables))
+        print(f"wrote {args.score_table}")
 
 
 if __name__ == "__main__":

@@ -412,6 +412,54 @@ def test_allocation_table_of_a_gamma_sweep_has_a_row_per_gamma_set(tmp_path):
     assert lines[3] == "| point (swept, gammas 0.5:0.6, 1 seed(s)) | 0.50 +- 0.00 | 0.50 +- 0.00 |"
 
 
+def _scores_run(run_dir, scores_by_member, steps_per_generation=100, total_steps=400):
+    """A hand-made run folder: member m's generation g (from 1) tests scores_by_member[m][g - 1], selected at
+    (g - 1) * steps_per_generation env steps, its generation ending at g * steps_per_generation."""
+    run_dir.mkdir()
+    members = [dict(seed=m) for m in range(len(scores_by_member))]
+    (run_dir / "config.json").write_text(json.dumps(dict(task="point", algo="ea", members=members, sweep={},
+                                                         total_steps=total_steps, config=dict(gammas=[]))))
+    with open(run_dir / "metrics.csv", "w") as file:
+        file.write("member,generation,env_steps,champion_steps,champion_score\n")
+        for m, scores in enumerate(scores_by_member):
+            file.writelines(f"{m},{g + 1},{(g + 1) * steps_per_generation},{g * steps_per_generation},{s}\n"
+                            for g, s in enumerate(scores))
+    return run_dir
+
+
+def test_score_table_gives_mean_and_ci_over_seeds_at_env_steps_and_over_the_last_generations(tmp_path, capsys):
+    plot = load_script("plot")
+    scores = [[0, 10, 20, 30, 40, 50], [0, 20, 40, 60, 80, 100], [0, 30, "nan", 90, 120, 150]]  # one untested
+    run_dir = _scores_run(tmp_path / "run", scores)
+    lines = plot.score_table([run_dir], at=[150, 250, 600], last=2).splitlines()
+    assert lines[0] == ("| champion score (mean +- 95% CI over seeds) | 150 | 250 | 600 | last 2 tested generations |")
+    # At 150 env steps the seeds' curves read 15, 30 and 45 (the third's untested generation is skipped); at
+    # 250, 25, 50 and 75; 600 is past every seed's last tested generation (selected at 500).
+    at_150 = np.array([15.0, 30.0, 45.0])
+    half = 4.303 * at_150.std(ddof=1) / np.sqrt(3)
+    last = np.array([45.0, 90.0, 135.0])
+    expected = (f"| ea, 3 seed(s) | 30 +- {half:,.0f} | 50 +- {half * 25 / 15:,.0f} | n/a | "
+                f"90 +- {4.303 * last.std(ddof=1) / np.sqrt(3):,.0f} |")
+    assert lines[2] == expected
+    # --until keeps each member's generations up to its first at or past that many env steps.
+    until = plot.rows_by_member(run_dir, until=250)
+    assert [len(rows) for rows in until.values()] == [3, 3, 3]
+    assert [len(rows) for rows in plot.rows_by_member(run_dir, until=10_000).values()] == [6, 6, 6]
+    table = tmp_path / "scores.md"
+    plot.main([str(run_dir), "--score_table", str(table), "--until", "0.3k", "--last", "1"])
+    # Default columns: 10, 25, 50 and 75% of total_steps (40, 100, 200, 300 env steps), seeds up to generation 3.
+    rows = table.read_text().splitlines()
+    assert rows[0].split(" | ")[1:5] == ["40", "100", "200", "300"]
+    # The third seed's last tested champion within them was selected at 100 steps: 200 and 300 are past it.
+    assert rows[2] == "| ea, 3 seed(s) | 8 +- 10 | 20 +- 25 | n/a | n/a | 30 +- 25 |"
+    assert plot.parse_steps("1.5M") == 1_500_000 and plot.parse_steps("250k") == 250_000
+    for argv, named in ((["--at", "100,x"], "--at 100,x"), (["--until", "-1"], "--until -1"),
+                        (["--last", "0"], "--last 0")):
+        with pytest.raises(SystemExit):
+            plot.main([str(run_dir), "--score_table", str(table)] + argv)
+        assert named in capsys.readouterr().err
+
+
 def test_evaluate_runs_the_saved_champion(full_run, tmp_path, capsys):
     evaluate = load_script("evaluate")
     run_dir, summary = full_run
