@@ -84,6 +84,14 @@ def on_side_stream(fn, static_argnums=()):
     return wrapped
 
 
+class PrintedTimes(dict):
+    """{phase: (first s, best s)} that prints each phase as it is measured, so a run cut short shows what it got."""
+
+    def __setitem__(self, name, value):
+        super().__setitem__(name, value)
+        print(f"{name}: {value[0]:.3f} s first call, {value[1]:.4f} s after", flush=True)
+
+
 def measure(task, config: CERLConfig, repeats: int = 3, generation_only: bool = False) -> dict:
     """Seconds of each phase of one generation in which every episode runs `max_episode_steps` steps."""
     task = never_ending(task)
@@ -96,7 +104,7 @@ def measure(task, config: CERLConfig, repeats: int = 3, generation_only: bool = 
     actors = jax.vmap(lambda key: nets.init_actor(key, task.obs_size))(jax.random.split(jax.random.PRNGKey(2),
                                                                                        k + b + tested))
     noise = jnp.concatenate([jnp.zeros(k), jnp.full(b, config.exploration_noise), jnp.zeros(tested)])
-    times, steps = {}, (k + b) * limit
+    times, steps = PrintedTimes(), (k + b) * limit
     if generation_only:
         _generations(state, config, task, repeats, times)
         return dict(task=task.name, backend=task.backend, device=jax.devices()[0].device_kind, env_steps=steps,
@@ -145,9 +153,8 @@ def _rounded(times: dict) -> dict:
 
 def _generations(state, config: CERLConfig, task, repeats: int, times: dict):
     """Time the whole generation in each update order (the updates owed are set to a full generation's); returns
-    the state and the compiled generation of the default order."""
+    the last order's state and compiled generation (the first's state was donated to it)."""
     steps = (config.pop_size + config.rollout_size) * cerl.episode_limit(config, task)
-    compiled = {}
     for order in ("after_rollouts", "during_rollouts"):
         cfg = config.replace(update_order=order)
         if order == "during_rollouts":  # its state carries the transitions waiting for the next generation
@@ -165,8 +172,7 @@ def _generations(state, config: CERLConfig, task, repeats: int, times: dict):
         times[name] = (first + compile_s, best)
         if async_calls:
             print(f"{name}: {async_calls} async call(s) on another stream", flush=True)
-        compiled[order] = whole
-    return state, compiled["after_rollouts"]
+    return state, whole
 
 
 def table(result: dict) -> str:

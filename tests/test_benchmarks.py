@@ -83,3 +83,21 @@ def test_suite_physics_flags_are_accepted_by_xla(tmp_path):
     for flags in suite.PHYSICS_FLAGS:  # XLA aborts the process on a flag or value it does not know
         result, _ = suite.run_json([script], tmp_path / "log", 120, flags)
         assert result == dict(value=8.0), (flags, result)
+
+
+def test_phases_time_every_phase_of_a_generation_of_full_episodes(capsys):
+    from cerl_jax.config import CERLConfig
+    config = CERLConfig(hidden_sizes=(8, 8), buffer_capacity=2_048, batch_size=16, max_episode_steps=6)
+    result = phases.measure(envs.make("point", max_episode_steps=6), config, repeats=1)
+    k, b = config.pop_size, config.rollout_size
+    assert result["env_steps"] == (k + b) * 6 and result["loop_steps"] == 6  # every episode ran to its limit
+    assert result["updates"] == (k + b) * 6 // config.policy_delay * config.policy_delay
+    names = ["rollout loop, training and test envs", "rollout loop, training envs only", "buffer insert",
+             "updates, cycle count known to the compiler", "updates, cycle count traced (as in a generation)",
+             "selection and evolution", "whole generation", "whole generation, learning during the rollouts",
+             "host: metrics.csv, timing.csv, TensorBoard"]
+    assert list(result["phases"]) == names
+    printed = capsys.readouterr().out  # each phase is printed as it is measured
+    assert all(f"{name}: " in printed for name in names)
+    rows = phases.table(result).splitlines()
+    assert len(rows) == 2 + len(names) and rows[2 + names.index("whole generation")].endswith("| 100% |")
