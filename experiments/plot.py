@@ -196,18 +196,20 @@ def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", po
     """Markdown table: per curve, the mean +- 95% CI over seeds of `metric` interpolated at each env-step count
     of `at` (n/a past a seed's last tested generation), and of each seed's mean over its last `last` tested
     generations."""
-    lines = [f"| {metric.replace('_', ' ')} (mean +- 95% CI over seeds) | "
+    record = json.loads((pathlib.Path(run_dirs[0]) / "config.json").read_text())
+    lines = [f"| {metric_name(metric, record)} (mean +- 95% CI over seeds) | "
              + " | ".join(steps_label(a) for a in at) + f" | last {last} tested generations |",
              "| --- |" + " --- |" * (len(at) + 1)]
     cell = lambda m, h, n: f"{m:,.0f}" + (f" +- {h:,.0f}" if n > 1 else "")  # noqa: E731
     for name, curves in named_curves(run_dirs, metric, "steps", pool, until):
+        untested = any(len(x) == 0 for x, _ in curves)  # a seed with no tested generation has no figure
         cells = []
         for a in at:
-            if any(len(x) == 0 or a < x[0] or a > x[-1] for x, _ in curves):
+            if untested or any(a < x[0] or a > x[-1] for x, _ in curves):
                 cells.append("n/a")
             else:
                 cells.append(cell(*ci_95([np.interp(a, x, y) for x, y in curves]), len(curves)))
-        cells.append(cell(*ci_95([y[-last:].mean() for _, y in curves]), len(curves)))
+        cells.append("n/a" if untested else cell(*ci_95([y[-last:].mean() for _, y in curves]), len(curves)))
         lines.append(f"| {name}, {len(curves)} seed(s) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

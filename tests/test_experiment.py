@@ -452,6 +452,9 @@ def test_score_table_gives_mean_and_ci_over_seeds_at_env_steps_and_over_the_last
     assert rows[0].split(" | ")[1:5] == ["40", "100", "200", "300"]
     # The third seed's last tested champion within them was selected at 100 steps: 200 and 300 are past it.
     assert rows[2] == "| ea, 3 seed(s) | 8 +- 10 | 20 +- 25 | n/a | n/a | 30 +- 25 |"
+    # A seed with no tested generation leaves every cell of its curve without a figure.
+    never = _scores_run(tmp_path / "never", [[0, 10, 20], ["nan", "nan", "nan"]])
+    assert plot.score_table([never], at=[100], last=2).splitlines()[2] == "| ea, 2 seed(s) | n/a | n/a |"
     assert plot.parse_steps("1.5M") == 1_500_000 and plot.parse_steps("250k") == 250_000
     for argv, named in ((["--at", "100,x"], "--at 100,x"), (["--until", "-1"], "--until -1"),
                         (["--last", "0"], "--last 0")):
