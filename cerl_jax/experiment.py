@@ -87,7 +87,8 @@ class Plan:
 
 
 def code_record() -> dict:
-    """What runs: the package version, a hash of the library's and the tasks' sources, and key library versions."""
+    """What runs: the package version, a hash of the library's and the tasks' sources, key library versions,
+    the device kind and the XLA flags."""
     root = pathlib.Path(__file__).resolve().parents[1]
     digest = hashlib.sha256()
     for path in sorted([*root.glob("cerl_jax/*.py"), *root.glob("envs/*.py")]):
@@ -98,7 +99,8 @@ def code_record() -> dict:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
-    return dict(version=__version__, source_sha256=digest.hexdigest()[:16], **versions)
+    return dict(version=__version__, source_sha256=digest.hexdigest()[:16], **versions,
+                device=jax.devices()[0].device_kind, xla_flags=os.environ.get("XLA_FLAGS", ""))
 
 
 def _read_record(run_dir: pathlib.Path) -> dict:

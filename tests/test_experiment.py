@@ -370,6 +370,7 @@ def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_pa
     code = json.loads((first / "config.json").read_text())["code"]
     assert len(code) == 1 and code[0] == json.loads(json.dumps(experiment.code_record()))
     assert len(code[0]["source_sha256"]) == 16 and code[0]["jax"] == jax.__version__
+    assert code[0]["device"] == jax.devices()[0].device_kind and code[0]["xla_flags"] == os.environ["XLA_FLAGS"]
     changed = tmp_path / "changed"
     _copy_run(first, changed, seeds=[31, 32])
     record = json.loads((changed / "config.json").read_text())
