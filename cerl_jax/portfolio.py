@@ -208,10 +208,9 @@ def interleaved_train(portfolio: LearnerState, buffer: replay.ReplayBuffer, key,
             if axis_name is None:  # the condition below was this learner set's own
                 return ran
             return jax.tree.map(lambda new, old: jnp.where(due, new, old), ran, carry)  # members not due keep theirs
-        if axis_name is None:
-            return jax.lax.cond(due, run, lambda carry: carry, carry)
         # Under vmap a condition that differs between members would become a select, running both branches.
-        return jax.lax.cond(jax.lax.pmax(due.astype(jnp.int32), axis_name) > 0, run, lambda carry: carry, carry)
+        any_due = due if axis_name is None else jax.lax.pmax(due.astype(jnp.int32), axis_name) > 0
+        return jax.lax.cond(any_due, run, lambda carry: carry, carry)
 
     zeros = jnp.zeros(portfolio.gamma.shape, jnp.float32)
     return step, (portfolio, UpdateInfo(zeros, zeros, zeros), jnp.zeros((), jnp.int32))
