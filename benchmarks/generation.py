@@ -4,10 +4,12 @@ XLA_FLAGS in the environment apply; no compiled program is loaded from or kept i
 programs are built as `experiments/` builds them (the episodes' start states drawn by a second program,
 compiled beside the generations in another thread); `--resets inside` compiles the resets into one program."""
 import argparse
+import hashlib
 import json
 import time
 
 import jax
+import numpy as np
 
 import envs
 from cerl_jax import experiment, sweep
@@ -50,11 +52,17 @@ def main():
             print(json.dumps(rows[-1]), flush=True)
     dt = time.time() - t
     steps = int(states.env_steps.min())
+    digest = hashlib.sha256()  # of the final states, buffers included: equal programs give equal digests
+    for leaf in jax.tree.leaves(states):
+        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        digest.update(np.ascontiguousarray(jax.device_get(leaf)).tobytes())
     print(json.dumps(dict(task=a.task, seeds=a.seeds, resets=a.resets, update_order=a.update_order,
                           cycles_per_rollout_step=a.cycles_per_rollout_step, device=jax.devices()[0].device_kind,
                           compile_s=round(compile_s, 1),
                           wall_s=round(dt, 1), env_steps=steps, env_steps_per_s=round(steps / dt),
-                          generations=rows[-1]["gen"], final_champion=rows[-1]["champ"])))
+                          generations=rows[-1]["gen"], final_champion=rows[-1]["champ"],
+                          state_sha256=digest.hexdigest()[:16])))
 
 
 if __name__ == "__main__":

@@ -54,6 +54,14 @@ def run_json(argv, log, timeout, xla_flags=""):
     return json.loads(lines[-1]), wall
 
 
+def same_state(found: dict, res: dict) -> str:
+    """Whether `res` ended in the same state (digest) as the default flags' first generation run."""
+    first = found.get("generation default flags", {}).get("state_sha256")
+    if res is found.get("generation default flags") or not first or "state_sha256" not in res:
+        return ""
+    return ", the same as default flags'" if res["state_sha256"] == first else ", NOT the same as default flags'"
+
+
 def buffer_bytes(task_name: str, capacity: int):
     """(bytes the ring buffer allocates, bytes its transitions need) for `capacity` transitions of the task."""
     import jax
@@ -172,10 +180,13 @@ def main():
         row(f"Humanoid physics / updates / both in one loop, per env step, {name}",
             res.get("error") or " / ".join(f"{ms[k]:.3f}" if k in ms else "failed"
                                            for k in ("physics", "updates", "both_one_stream")) + " ms")
-        res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--steps", a.compile_steps], log, a.timeout, flags)
-        results["concurrent"][f"generation {name}"] = res
-        row(f"Humanoid CERL generation, {name}", res.get("error") or f"compile {res['compile_s']} s, then "
-            f"{res['env_steps_per_s']:,} env steps/s over {res['env_steps']:,} env steps")
+        for repeat in ("", ", again")[:2 if not flags else 1]:  # default flags twice: is the run reproducible?
+            res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--steps", a.compile_steps], log, a.timeout,
+                              flags)
+            results["concurrent"][f"generation {name}{repeat}"] = res
+            row(f"Humanoid CERL generation, {name}{repeat}", res.get("error") or f"compile {res['compile_s']} s, "
+                f"then {res['env_steps_per_s']:,} env steps/s over {res['env_steps']:,} env steps, final state "
+                f"{res.get('state_sha256', '?')}" + same_state(results["concurrent"], res))
 
     if a.full_steps and "full" in parts:
         run_dir = out / f"humanoid-{a.full_steps}"

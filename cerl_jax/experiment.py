@@ -20,7 +20,7 @@ from jax.experimental.compilation_cache import compilation_cache as jax_cache
 import envs
 from cerl_jax import __version__, baselines, cerl, distribute, sweep
 from cerl_jax.config import CERLConfig
-from cerl_jax.flags import (CONTROL_DEFAULTS, DEFAULT_COMPILATION_CACHE, DEFAULT_SEEDS, SMALL, UsageError,
+from cerl_jax.flags import (CONCURRENT_KERNELS, CONTROL_DEFAULTS, DEFAULT_COMPILATION_CACHE, DEFAULT_SEEDS, SMALL, UsageError,
                             active_presets, config_from_args, parse_sweep, parser_for)
 from cerl_jax.run_folder import (CheckpointError, MetricsLog, checkpoint_manager, latest_checkpoint, restore_latest,
                                  save_checkpoint, swept_cell, write_champion, write_json)
@@ -428,6 +428,21 @@ def use_compilation_cache(folder: str | None):
     return path
 
 
+def use_concurrent_kernels():
+    """Adds CONCURRENT_KERNELS to XLA_FLAGS; JAX reads them when it starts its backends, so it must not have yet."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "--xla_gpu_command_buffer_scheduling_mode" in flags:
+        if CONCURRENT_KERNELS not in flags.split():
+            raise UsageError(f"--concurrent_kernels true conflicts with XLA_FLAGS={flags!r}, which sets another "
+                             "--xla_gpu_command_buffer_scheduling_mode")
+        return
+    from jax._src import xla_bridge  # no public way to ask whether JAX has started; without it, no check
+    if getattr(xla_bridge, "backends_are_initialized", lambda: False)():
+        raise UsageError("--concurrent_kernels true must be given before JAX has started (this process already "
+                         f"used a device); set XLA_FLAGS='{CONCURRENT_KERNELS}' before starting Python instead")
+    os.environ["XLA_FLAGS"] = f"{flags} {CONCURRENT_KERNELS}".strip()
+
+
 def run(args) -> dict:
     """Checks and then runs the experiment that parsed `args` describe."""
     return execute(prepare(args))
@@ -437,6 +452,11 @@ def main(task_name: str, total_steps: int, description: str | None = None, prese
     """Entry point of an experiment script: parses `argv`, reports bad flags as usage errors, runs."""
     parser = parser_for(task_name, total_steps, description, presets)
     args = parser.parse_args(argv)
+    if args.concurrent_kernels:
+        try:
+            use_concurrent_kernels()
+        except UsageError as error:
+            parser.error(str(error))
     given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
     if any(given):
         if not all(given):

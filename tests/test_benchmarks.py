@@ -93,19 +93,25 @@ def test_suite_concurrent_part_runs_each_measurement_under_each_flag(tmp_path, m
         calls.append((script, xla_flags))
         if script == "overlap.py":  # one loop failing leaves the others' figures
             return dict(device="X", per_iteration_ms=dict(physics=2.0, updates=2.5)), 1.0
-        if script == "generation.py":
-            return dict(device="X", compile_s=50.0, env_steps_per_s=1500, env_steps=3000), 1.0
+        if script == "generation.py":  # the last flags change the final state
+            digest = "b" * 16 if xla_flags == suite.CONCURRENT_FLAGS[-1] else "a" * 16
+            return dict(device="X", compile_s=50.0, env_steps_per_s=1500, env_steps=3000, state_sha256=digest), 1.0
         return dict(device="X", scan_steps_per_s=3000), 1.0
 
     monkeypatch.setattr(suite, "run_json", fake_run_json)
     monkeypatch.setattr(sys, "argv", ["suite.py", "--parts", "concurrent", "--out", str(tmp_path)])
     suite.main()
     scripts = ("portfolio_update.py", "overlap.py", "generation.py")
-    assert calls == [(script, flags) for flags in suite.CONCURRENT_FLAGS for script in scripts]
+    expected = [(script, flags) for flags in suite.CONCURRENT_FLAGS for script in scripts]
+    expected.insert(3, ("generation.py", ""))  # default flags' generation run twice
+    assert calls == expected
     table = capsys.readouterr().out.split("| measurement (X) | figure |")[1]
     assert table.count("| 2.000 / 2.500 / failed ms |") == 3 and table.count("3,000 scan steps/s") == 3
     assert f"Humanoid CERL generation, {suite.CONCURRENT} | compile 50.0 s" in table
-    assert len(json.loads((tmp_path / "results.json").read_text())["concurrent"]) == 9
+    assert "default flags, again | compile 50.0 s, then 1,500 env steps/s over 3,000 env steps, final state " \
+           f"{'a' * 16}, the same as default flags' |" in table
+    assert table.count(", the same as default flags'") == 2 and table.count("NOT the same") == 1
+    assert len(json.loads((tmp_path / "results.json").read_text())["concurrent"]) == 10
 
 
 def test_phases_time_every_phase_of_a_generation_of_full_episodes(capsys):

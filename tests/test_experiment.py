@@ -589,3 +589,30 @@ def test_devices_must_divide_the_sweep(tmp_path, capsys, no_execute):
         run_main(TINY + ["--run_dir", str(tmp_path / "x"), "--devices", "3"])
     err = capsys.readouterr().err
     assert "--devices" in err and "evenly" in err
+
+
+def test_concurrent_kernels_adds_the_xla_flag_before_jax_starts(monkeypatch):
+    from jax._src import xla_bridge
+
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)  # as in a fresh process
+    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
+    experiment.use_concurrent_kernels()
+    assert os.environ["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {flags.CONCURRENT_KERNELS}"
+    experiment.use_concurrent_kernels()  # already there: unchanged
+    assert os.environ["XLA_FLAGS"].count("scheduling_mode") == 1
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_command_buffer_scheduling_mode=LHS")
+    with pytest.raises(flags.UsageError, match="conflicts with XLA_FLAGS"):
+        experiment.use_concurrent_kernels()
+    # XLA accepts the flag where it does nothing (this CPU), so the switch is safe on any machine.
+    env = dict(os.environ, XLA_FLAGS=flags.CONCURRENT_KERNELS)
+    done = subprocess.run([sys.executable, "-c", "import jax; print(float(jax.numpy.ones(2).sum()))"], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "2.0", done.stderr
+
+
+def test_concurrent_kernels_after_jax_started_is_a_usage_error(tmp_path, monkeypatch, capsys):
+    jax.numpy.ones(1).block_until_ready()  # this process has started JAX
+    monkeypatch.setenv("XLA_FLAGS", "")
+    with pytest.raises(SystemExit):
+        run_main(TINY + ["--run_dir", str(tmp_path / "r"), "--concurrent_kernels", "true"])
+    assert "before JAX has started" in capsys.readouterr().err and not (tmp_path / "r").exists()
