@@ -20,8 +20,8 @@ from jax.experimental.compilation_cache import compilation_cache as jax_cache
 import envs
 from cerl_jax import __version__, baselines, cerl, distribute, sweep
 from cerl_jax.config import CERLConfig
-from cerl_jax.flags import (CONCURRENT_KERNELS, CONTROL_DEFAULTS, DEFAULT_COMPILATION_CACHE, DEFAULT_SEEDS, SMALL, UsageError,
-                            active_presets, config_from_args, parse_sweep, parser_for)
+from cerl_jax.flags import (CONCURRENT_KERNELS, CONTROL_DEFAULTS, DEFAULT_COMPILATION_CACHE, DEFAULT_SEEDS, SMALL,
+                            UsageError, active_presets, config_from_args, parse_sweep, parser_for)
 from cerl_jax.run_folder import (CheckpointError, MetricsLog, checkpoint_manager, latest_checkpoint, restore_latest,
                                  save_checkpoint, swept_cell, write_champion, write_json)
 
