@@ -227,6 +227,8 @@ def _reason(error: Exception) -> str:
 
 def _set_aside(run_dir: pathlib.Path, steps: list):
     """Moves unrestorable checkpoints to corrupt_checkpoints/, where they no longer count as checkpoints."""
+    if not steps:
+        return
     folder = run_dir / "corrupt_checkpoints"
     folder.mkdir(exist_ok=True)
     for step in steps:

@@ -223,6 +223,7 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch
     by_member = lambda path: sorted(path.read_text().splitlines(), key=lambda line: line.split(",")[:1])
     assert by_member(run_dir / "metrics.csv") == by_member(full_dir / "metrics.csv")
     assert json.loads((run_dir / "config.json").read_text())["total_steps"] == BUDGET
+    assert not (run_dir / "corrupt_checkpoints").exists()  # the lost checkpoint was gone, none was damaged
     current = json.loads(json.dumps(experiment.code_record()))
     assert json.loads((run_dir / "config.json").read_text())["code"] == [older, current]  # every version that ran it
     assert summary["best_score"] == json.loads((full_dir / "summary.json").read_text())["best_score"]
