@@ -61,7 +61,7 @@ class CERLConfig:
 
     # Shared replay buffer.
     buffer_capacity: int = 1_000_000
-    # True: transitions holding NaN or inf (MJX produces some) are left out of the buffer instead of stopping a run.
+    # True: transitions holding NaN or inf (should the physics produce them) are left out instead of stopping a run.
     drop_nonfinite_transitions: bool = False
 
     # Resource manager (allocation of b learner rollouts).

@@ -36,8 +36,9 @@ def _below(bits, bound):
 
 
 def _unit_interval(bits):
-    """Floats uniform on the open interval (0, 1), from the top 24 bits."""
-    return ((bits >> 8).astype(jnp.float32) + 0.5) * (2.0 ** -24)
+    """Floats uniform on the open interval (0, 1), from the top 24 bits. The top value's midpoint rounds to 1.0 in
+    float32 (an infinite normal draw, once in 2**24), so it is kept at the largest float below 1."""
+    return jnp.minimum(((bits >> 8).astype(jnp.float32) + 0.5) * (2.0 ** -24), np.float32(1 - 2.0 ** -24))
 
 
 def _standard_normal(bits, dtype):

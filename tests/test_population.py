@@ -177,6 +177,23 @@ def test_large_matrix_draw_counts_frequencies_coverage_and_exact_replay():
     assert P.num_mutation_draws(100, 0.29) == 29
 
 
+def test_every_uint32_gives_a_finite_draw_inside_the_open_interval():
+    # The top 24-bit value's midpoint rounds to 1.0 in float32; as an N(0,1) draw it was +inf, once in 2**24
+    # draws (about once per 90 Humanoid generations), and its mutation set a weight to +-finfo.max.
+    edges = jnp.asarray(np.r_[np.arange(512), 2**32 - 1 - np.arange(512)].astype(np.uint32))
+    unit = np.asarray(P._unit_interval(edges))
+    assert np.all((unit > 0) & (unit < 1)) and unit.max() == np.float32(1 - 2.0**-24)
+    normal = np.asarray(P._standard_normal(edges, jnp.float32))
+    assert np.all(np.isfinite(normal)) and 5 < normal.max() < 6 and -6 < normal.min() < -5
+    middle = jnp.asarray(np.random.default_rng(0).integers(0, 2**32 - 256, 4096, dtype=np.uint32))
+    np.testing.assert_array_equal(P._unit_interval(middle), ((middle >> 8).astype(np.float32) + 0.5) * 2.0**-24)
+    # A draw that hit it (Humanoid-sized matrix, super-mutation): the weight stays within a few hundred times itself.
+    draws = P.MutationDraws(index=jnp.array([5]), kind=jnp.array([P.SUPER]),
+                            noise=P._standard_normal(jnp.array([2**32 - 1], jnp.uint32), jnp.float32),
+                            reset_value=jnp.zeros(1))
+    assert 1 < float(apply_mutations(jnp.ones((400, 300)), draws, DEFAULT).max()) < 100
+
+
 def test_mutation_rules_scale_as_specified():
     matrix = jnp.array([[2.0, -3.0, 5.0]])
     draws = P.MutationDraws(index=jnp.array([0, 1, 2]), kind=jnp.array([P.NORMAL, P.SUPER, P.RESET]),
