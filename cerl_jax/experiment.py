@@ -163,7 +163,7 @@ def prepare(args) -> Plan:
     backend = setting("backend", None) or valid_backends[0]
     if backend not in valid_backends:
         raise UsageError(f"backend {backend!r} is not valid for task {task!r}; valid: {', '.join(valid_backends)}")
-    # A new run starts from the paper's values, leaving out the physics' odd NaN step on brax's backends.
+    # A new run starts from the paper's values; on brax's backends a non-finite physics step is left out.
     base_config = saved_config if resume else CERLConfig(drop_nonfinite_transitions=backend != "jax")
     algo = setting("algo", "cerl")
     gamma = setting("baseline_gamma", None)
