@@ -31,6 +31,9 @@ class CERLConfig:
     reset_mut_prob: float = 0.05
     # "relative": w <- w * (1 + N(0, s)) as the original code; "literal": w <- w * N(0, s) as Algorithm 4 reads.
     mutation_rule: str = "relative"
+    # Largest |weight| a mutation leaves (clipped there); 0: any finite float32; the original code: 1e7. LayerNorm
+    # hides a layer's scale from selection, so weights can grow by super-mutation until the forward pass overflows.
+    mutation_weight_limit: float = 0.0
     migration_period: int = 5  # omega, generations between Lamarckian transfers
 
     # Portfolio of TD3 learners, one per discount; () runs neuroevolution alone.
@@ -131,6 +134,7 @@ class CERLConfig:
         integer("tournament_size", 1, "must be an integer >= 1")
         number("mut_strength", 0.0, allowed="must be >= 0")
         number("super_mut_factor", 0.0, allowed="must be >= 0")
+        number("mutation_weight_limit", 0.0, allowed="must be >= 0 (0: no limit but float32's)")
         if self.mutation_rule not in MUTATION_RULES:
             _fail("mutation_rule", self.mutation_rule, f"must be one of {MUTATION_RULES}")
         integer("migration_period", 1, "must be an integer >= 1")

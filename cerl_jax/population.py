@@ -162,7 +162,7 @@ def apply_mutations(matrix, draws: MutationDraws, config: CERLConfig):
     applies = ~is_reset & (step > last_reset[draws.index])
     factor = jnp.where(applies, mutation_factors(draws, config), 1).astype(flat.dtype)
     product = jnp.ones_like(flat).at[draws.index].multiply(factor)
-    limit = jnp.finfo(flat.dtype).max
+    limit = config.mutation_weight_limit or jnp.finfo(flat.dtype).max
     return jnp.clip(start * product, -limit, limit).reshape(matrix.shape)
 
 
@@ -201,7 +201,7 @@ def mutate_stacked(key, stacked_params, config: CERLConfig):
 
 def mutate(key, params, config: CERLConfig):
     """Algorithm 4 on every weight matrix (2-D leaf), vectors untouched; the original also mutated biases and
-    LayerNorm at reduced rates and clamped weights at +-1e7 (here values are only kept finite)."""
+    LayerNorm at reduced rates and clamped weights at +-1e7 (here `mutation_weight_limit`, default: finite only)."""
     return _unstack(mutate_stacked(key, _stack(params), config))
 
 

@@ -194,6 +194,18 @@ def test_every_uint32_gives_a_finite_draw_inside_the_open_interval():
     assert 1 < float(apply_mutations(jnp.ones((400, 300)), draws, DEFAULT).max()) < 100
 
 
+def test_mutation_weight_limit_clips_as_the_original_code_or_keeps_only_finite_values():
+    matrix = jnp.array([[1e6, -1e6, 2.0]])
+    draws = P.MutationDraws(index=jnp.array([0, 1, 2]), kind=jnp.array([P.SUPER, P.SUPER, P.NORMAL]),
+                            noise=jnp.array([5.0, 1e33, 1.0]), reset_value=jnp.zeros(3))
+    original = apply_mutations(matrix, draws, CERLConfig(mutation_weight_limit=1e7))
+    np.testing.assert_allclose(original, [[1e7, -1e7, 2.2]], rtol=1e-6)  # 5.1e7 and -1e40 clipped
+    finite = apply_mutations(matrix, draws, DEFAULT)
+    np.testing.assert_allclose(finite, [[5.1e7, -np.finfo(np.float32).max, 2.2]], rtol=1e-6)
+    with pytest.raises(ValueError, match="mutation_weight_limit=-1.0 is invalid"):
+        CERLConfig(mutation_weight_limit=-1.0)
+
+
 def test_mutation_rules_scale_as_specified():
     matrix = jnp.array([[2.0, -3.0, 5.0]])
     draws = P.MutationDraws(index=jnp.array([0, 1, 2]), kind=jnp.array([P.NORMAL, P.SUPER, P.RESET]),
