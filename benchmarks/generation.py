@@ -53,9 +53,7 @@ def main():
     dt = time.time() - t
     steps = int(states.env_steps.min())
     digest = hashlib.sha256()  # of the final states, buffers included: equal programs give equal digests
-    for leaf in jax.tree.leaves(states):
-        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-            leaf = jax.random.key_data(leaf)
+    for leaf in jax.tree.leaves(states):  # the states' keys are raw uint32 arrays (jax.random.PRNGKey)
         digest.update(np.ascontiguousarray(jax.device_get(leaf)).tobytes())
     print(json.dumps(dict(task=a.task, seeds=a.seeds, resets=a.resets, update_order=a.update_order,
                           cycles_per_rollout_step=a.cycles_per_rollout_step, device=jax.devices()[0].device_kind,
