@@ -180,7 +180,7 @@ def main():
         row(f"Humanoid physics / updates / both in one loop, per env step, {name}",
             res.get("error") or " / ".join(f"{ms[k]:.3f}" if k in ms else "failed"
                                            for k in ("physics", "updates", "both_one_stream")) + " ms")
-        for repeat in ("", ", again")[:2 if not flags else 1]:  # default flags twice: is the run reproducible?
+        for repeat in ("",) if flags else ("", ", again"):  # default flags twice: is the run reproducible?
             res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--steps", a.compile_steps], log, a.timeout,
                               flags)
             results["concurrent"][f"generation {name}{repeat}"] = res
