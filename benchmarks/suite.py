@@ -32,6 +32,9 @@ PHYSICS_ENVS = 70  # one seed's generation batch: 20 training and 50 test envs
 # recorded into the graphs too (so that the physics' solver loops and the updates can share one graph).
 CONCURRENT = "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
 CONCURRENT_FLAGS = ("", CONCURRENT, f"{CONCURRENT} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL")
+# Its generation runs add this: with XLA's own GPU scatters and reductions no two runs end in the same state, so
+# only under deterministic ops does the same digest under each flag show that the flag kept the results.
+DETERMINISTIC = "--xla_gpu_deterministic_ops=true"
 
 
 def run_json(argv, log, timeout, xla_flags=""):
@@ -182,9 +185,10 @@ def main():
                                            for k in ("physics", "updates", "both_one_stream")) + " ms")
         for repeat in ("",) if flags else ("", ", again"):  # default flags twice: is the run reproducible?
             res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--steps", a.compile_steps], log, a.timeout,
-                              flags)
+                              f"{DETERMINISTIC} {flags}".strip())
             results["concurrent"][f"generation {name}{repeat}"] = res
-            row(f"Humanoid CERL generation, {name}{repeat}", res.get("error") or f"compile {res['compile_s']} s, "
+            row(f"Humanoid CERL generation, deterministic ops, {name}{repeat}", res.get("error") or
+                f"compile {res['compile_s']} s, "
                 f"then {res['env_steps_per_s']:,} env steps/s over {res['env_steps']:,} env steps, final state "
                 f"{res.get('state_sha256', '?')}" + same_state(results["concurrent"], res))
 

@@ -20,8 +20,9 @@ from jax.experimental.compilation_cache import compilation_cache as jax_cache
 import envs
 from cerl_jax import __version__, baselines, cerl, distribute, sweep
 from cerl_jax.config import CERLConfig
-from cerl_jax.flags import (CONCURRENT_KERNELS, CONTROL_DEFAULTS, DEFAULT_COMPILATION_CACHE, DEFAULT_SEEDS, SMALL,
-                            UsageError, active_presets, config_from_args, parse_sweep, parser_for)
+from cerl_jax.flags import (CONCURRENT_KERNELS, CONTROL_DEFAULTS, DEFAULT_COMPILATION_CACHE, DEFAULT_SEEDS,
+                            DETERMINISTIC_OPS, SMALL, UsageError, active_presets, config_from_args, parse_sweep,
+                            parser_for)
 from cerl_jax.run_folder import (CheckpointError, MetricsLog, checkpoint_manager, latest_checkpoint, restore_latest,
                                  save_checkpoint, swept_cell, write_champion, write_json)
 
@@ -428,19 +429,37 @@ def use_compilation_cache(folder: str | None):
     return path
 
 
-def use_concurrent_kernels():
-    """Adds CONCURRENT_KERNELS to XLA_FLAGS; JAX reads them when it starts its backends, so it must not have yet."""
+def add_xla_flag(flag: str, switch: str, required: bool = True) -> bool:
+    """Adds `flag` (--NAME=VALUE) to XLA_FLAGS, which JAX reads when it starts; returns whether it is in effect.
+
+    Where XLA_FLAGS sets NAME otherwise or JAX has already started, `required` makes that a UsageError naming
+    `switch`; else XLA_FLAGS is left as it is."""
+    name = flag.partition("=")[0]
     flags = os.environ.get("XLA_FLAGS", "")
-    if "--xla_gpu_command_buffer_scheduling_mode" in flags:
-        if CONCURRENT_KERNELS not in flags.split():
-            raise UsageError(f"--concurrent_kernels true conflicts with XLA_FLAGS={flags!r}, which sets another "
-                             "--xla_gpu_command_buffer_scheduling_mode")
-        return
+    given = [f if "=" in f else f"{f}=true" for f in flags.split() if f.partition("=")[0] == name]
+    if given:
+        if given[-1] == flag:
+            return True
+        if required:
+            raise UsageError(f"{switch} conflicts with XLA_FLAGS={flags!r}, which sets {given[-1]}")
+        return False
     from jax._src import xla_bridge  # no public way to ask whether JAX has started; without it, no check
     if getattr(xla_bridge, "backends_are_initialized", lambda: False)():
-        raise UsageError("--concurrent_kernels true must be given before JAX has started (this process already "
-                         f"used a device); set XLA_FLAGS='{CONCURRENT_KERNELS}' before starting Python instead")
-    os.environ["XLA_FLAGS"] = f"{flags} {CONCURRENT_KERNELS}".strip()
+        if required:
+            raise UsageError(f"{switch} must be given before JAX has started (this process already used a device); "
+                             f"set XLA_FLAGS='{flag}' before starting Python instead")
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
+    return True
+
+
+def use_xla_switches(args):
+    """Puts --concurrent_kernels (on unless false, and required only where given) and --deterministic_ops into
+    XLA_FLAGS before JAX starts."""
+    if args.concurrent_kernels is not False:
+        add_xla_flag(CONCURRENT_KERNELS, "--concurrent_kernels true", required=args.concurrent_kernels is True)
+    if args.deterministic_ops:
+        add_xla_flag(DETERMINISTIC_OPS, "--deterministic_ops true")
 
 
 def run(args) -> dict:
@@ -452,11 +471,10 @@ def main(task_name: str, total_steps: int, description: str | None = None, prese
     """Entry point of an experiment script: parses `argv`, reports bad flags as usage errors, runs."""
     parser = parser_for(task_name, total_steps, description, presets)
     args = parser.parse_args(argv)
-    if args.concurrent_kernels:
-        try:
-            use_concurrent_kernels()
-        except UsageError as error:
-            parser.error(str(error))
+    try:
+        use_xla_switches(args)
+    except UsageError as error:
+        parser.error(str(error))
     given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
     if any(given):
         if not all(given):

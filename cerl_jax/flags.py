@@ -12,6 +12,7 @@ from cerl_jax.config import CERLConfig
 DEFAULT_SEEDS = (2018, 2019, 2020, 2021, 2022)
 DEFAULT_COMPILATION_CACHE = "~/.cache/cerl_jax/xla"
 CONCURRENT_KERNELS = "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"  # what --concurrent_kernels adds
+DETERMINISTIC_OPS = "--xla_gpu_deterministic_ops=true"  # what --deterministic_ops adds
 # Settings that only steer a run: a resumed run may change them (unset, they keep the saved values).
 CONTROL_DEFAULTS = dict(generations_per_call=1, checkpoint_every=20, keep_checkpoints=3, devices=1)
 
@@ -149,9 +150,14 @@ def parser_for(task_name: str, total_steps: int, description: str | None = None,
                      help="folder that keeps compiled programs across runs, so a resumed or repeated run loads "
                           "them instead of compiling (default: $CERL_JAX_COMPILATION_CACHE or "
                           f"{DEFAULT_COMPILATION_CACHE})")
-    run.add_argument("--concurrent_kernels", type=_parse_bool, default=False, metavar="true|false",
+    run.add_argument("--concurrent_kernels", type=_parse_bool, metavar="true|false",
                      help="true: the CUDA graphs XLA records run kernels that do not depend on each other at once "
-                          f"(adds {CONCURRENT_KERNELS} to XLA_FLAGS; GPU only; default false: XLA's order)")
+                          f"(adds {CONCURRENT_KERNELS} to XLA_FLAGS; GPU only); false: one after another. Default: "
+                          "true, unless XLA_FLAGS sets another scheduling mode or JAX has already started")
+    run.add_argument("--deterministic_ops", type=_parse_bool, default=False, metavar="true|false",
+                     help="true: a GPU run repeats bit for bit, at about a third fewer env steps/s (adds "
+                          f"{DETERMINISTIC_OPS} to XLA_FLAGS); default false: XLA's faster GPU scatters and "
+                          "reductions, whose float sums may come out in another order each run")
     run.add_argument("--stop_after", type=float, metavar="MINUTES",
                      help="checkpoint and stop once this much wall-clock has passed (for jobs with a time "
                           "limit); --resume continues (default: run to the budget)")

@@ -22,13 +22,15 @@ def x_column(metric: str) -> str:
     return "champion_steps" if metric == "champion_score" or metric.startswith("learner_test") else "env_steps"
 
 
-def rows_by_member(run_dir: pathlib.Path, until: float | None = None) -> dict:
-    """{member: its metrics.csv rows in generation order} of one run folder; with `until`, each member's rows up
-    to its first generation at or past `until` env steps (for members that ran on past a budget)."""
+def rows_by_member(run_dir: pathlib.Path, until: float | None = None, seeds=None) -> dict:
+    """{member: its metrics.csv rows in generation order} of one run folder (only the members of `seeds` if
+    given); with `until`, each member's rows up to its first generation at or past `until` env steps (for members
+    that ran on past a budget)."""
     members = {}
     with open(run_dir / "metrics.csv", newline="") as file:
         for row in csv.DictReader(file):
-            members.setdefault(int(row["member"]), []).append(row)
+            if seeds is None or int(row["seed"]) in seeds:
+                members.setdefault(int(row["member"]), []).append(row)
     if until is not None:
         for member, rows in members.items():
             past = [i for i, row in enumerate(rows) if float(row["env_steps"]) >= until]
@@ -61,14 +63,15 @@ def run_label(record: dict) -> str:
     return record["algo"]
 
 
-def load_curves(run_dir: pathlib.Path, metric: str, against: str = "steps", until: float | None = None):
+def load_curves(run_dir: pathlib.Path, metric: str, against: str = "steps", until: float | None = None,
+                seeds=None):
     """{label: [(x, values) per seed]} of one run folder, x in env steps or (`against="time"`) seconds;
-    sweep values join the algo in the label; `until` as in `rows_by_member`."""
+    sweep values join the algo in the label; `until` and `seeds` as in `rows_by_member`."""
     record = json.loads((run_dir / "config.json").read_text())
     swept = list(record.get("sweep", {}))
     x, curves = x_column(metric), {}
     elapsed = elapsed_by_generation(run_dir) if against == "time" else None
-    for rows in rows_by_member(run_dir, until).values():
+    for rows in rows_by_member(run_dir, until, seeds).values():
         label = " ".join([run_label(record), *(f"{n}={rows[0][n]}" for n in swept)])
         values = np.array([float(r[metric]) for r in rows])
         if elapsed is None:
@@ -147,10 +150,11 @@ def metric_name(metric: str, record: dict) -> str:
     return metric.replace("_", " ")
 
 
-def named_curves(run_dirs, metric: str, against: str = "steps", pool: bool = False, until: float | None = None):
+def named_curves(run_dirs, metric: str, against: str = "steps", pool: bool = False, until: float | None = None,
+                 seeds=None):
     """[(name, curves)] of every run folder's labels; a label shared by several folders gets the folder's name,
     unless `pool` joins the seeds of same-labelled folders into one curve."""
-    runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric, against, until)) for d in run_dirs]
+    runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric, against, until, seeds)) for d in run_dirs]
     if pool:
         return pooled(runs)
     labels = [label for _, curves in runs for label in curves]
@@ -159,7 +163,7 @@ def named_curves(run_dirs, metric: str, against: str = "steps", pool: bool = Fal
 
 
 def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "steps", pool: bool = False,
-         until: float | None = None):
+         until: float | None = None, seeds=None):
     """Draws every run folder's curves of each comma-separated `metric` into `out` (curves named as in
     `named_curves`), each the mean and 95% CI of its seeds with a tested generation; returns their labels."""
     metrics = metric.split(",")
@@ -168,17 +172,17 @@ def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "ste
     figure, axis = plt.subplots(figsize=(7, 4.5))
     labels = []
     for column in metrics:
-        named = named_curves(records, column, against, pool, until)
+        named = named_curves(records, column, against, pool, until, seeds)
         suffix = f": {metric_name(column, next(iter(records.values())))}" if len(metrics) > 1 else ""
         for name, curves in named:
             tested = [(x, y) for x, y in curves if len(x)]  # a seed with no tested generation has no curve
             if not tested:
                 print(f"warning: {name}{suffix}: no seed has a tested generation; not drawn", file=sys.stderr)
                 continue
-            seeds = f"{len(tested)} of {len(curves)} seeds tested" if len(tested) < len(curves) else \
+            counted = f"{len(tested)} of {len(curves)} seeds tested" if len(tested) < len(curves) else \
                 f"{len(curves)} seed(s)"
             grid, mean, half = mean_ci(tested)
-            labels.append(f"{name}{suffix}, {seeds}")
+            labels.append(f"{name}{suffix}, {counted}")
             line, = axis.plot(grid, mean, label=labels[-1])
             axis.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
     axis.set_xlabel("environment steps" if against == "steps" else "wall-clock seconds (compile included)")
@@ -202,7 +206,7 @@ def steps_label(steps: float) -> str:
 
 
 def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", pool: bool = False,
-                until: float | None = None) -> str:
+                until: float | None = None, seeds=None) -> str:
     """Markdown table: per curve, the mean +- 95% CI over seeds of `metric` interpolated at each env-step count
     of `at` (n/a past a seed's last tested generation), and of each seed's mean over its last `last` tested
     generations."""
@@ -211,7 +215,7 @@ def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", po
              + " | ".join(steps_label(a) for a in at) + f" | last {last} tested generations |",
              "| --- |" + " --- |" * (len(at) + 1)]
     cell = lambda m, h, n: f"{m:,.0f}" + (f" +- {h:,.0f}" if n > 1 else "")  # noqa: E731
-    for name, curves in named_curves(run_dirs, metric, "steps", pool, until):
+    for name, curves in named_curves(run_dirs, metric, "steps", pool, until, seeds):
         untested = any(len(x) == 0 for x, _ in curves)  # a seed with no tested generation has no figure
         cells = []
         for a in at:
@@ -224,20 +228,22 @@ def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", po
     return "\n".join(lines) + "\n"
 
 
-def allocation_rates(run_dir: pathlib.Path, until: float | None = None):
+def allocation_rates(run_dir: pathlib.Path, until: float | None = None, seeds=None):
     """{gammas: per-seed cumulative allocation rates}: each learner's share of all rollouts at the run's end
     (or at `until`, as in `rows_by_member`), the members grouped by their learners' gammas (one group unless the
-    gammas were swept)."""
+    gammas were swept); `seeds` as in `rows_by_member`."""
     record = json.loads((run_dir / "config.json").read_text())
-    groups, rows = {}, rows_by_member(run_dir, until)
+    groups, rows = {}, rows_by_member(run_dir, until, seeds)
     for index, member in enumerate(record["members"]):
+        if index not in rows:
+            continue
         gammas = tuple(member.get("gammas", record["config"]["gammas"]))
         counts = np.array([float(rows[index][-1][f"learner_count_{i}"]) for i in range(len(gammas))])
         groups.setdefault(gammas, []).append(counts / max(counts.sum(), 1))
     return {gammas: np.array(rates) for gammas, rates in groups.items()}
 
 
-def allocation_table(run_dirs, pool: bool = False, until: float | None = None) -> str:
+def allocation_table(run_dirs, pool: bool = False, until: float | None = None, seeds=None) -> str:
     """Markdown table (the paper's Table 1): mean +- std over seeds (no std for one seed) of each learner's share; with
     `pool`, one row per task and algorithm over all its folders. Columns name the gammas when every row has the
     same; otherwise they are learner indices and each row names its gammas."""
@@ -254,7 +260,7 @@ def allocation_table(run_dirs, pool: bool = False, until: float | None = None) -
     for folders in groups:
         joined = {}
         for run_dir in folders:
-            for gammas, rates in allocation_rates(run_dir, until).items():
+            for gammas, rates in allocation_rates(run_dir, until, seeds).items():
                 joined.setdefault(gammas, []).append(rates)
         task = json.loads((folders[0] / "config.json").read_text())["task"]
         rows += [(task, folders, g, np.concatenate(r)) for g, r in joined.items() if g]
@@ -305,6 +311,8 @@ def main(argv=None):
     parser.add_argument("--until", metavar="STEPS",
                         help="each member's generations up to its first at or past STEPS env steps, e.g. 1M (for "
                              "members that ran on past a budget)")
+    parser.add_argument("--seeds", metavar="SEED,...",
+                        help="only the members of these seeds, e.g. 2021 for one seed of a several-seed run folder")
     args = parser.parse_args(argv)
     try:
         until = parse_steps(args.until) if args.until else None
@@ -316,6 +324,10 @@ def main(argv=None):
         parser.error(f"--at {args.at}: not a comma-separated list of positive env-step counts (e.g. 100k,250k,1M)")
     if args.last < 1:
         parser.error(f"--last {args.last}: must be at least 1")
+    try:
+        seeds = {int(s) for s in args.seeds.split(",")} if args.seeds else None
+    except ValueError:
+        parser.error(f"--seeds {args.seeds}: not a comma-separated list of integer seeds (e.g. 2021,2022)")
     for run_dir in args.run_dirs:
         path = pathlib.Path(run_dir) / "metrics.csv"
         if not path.exists():
@@ -325,19 +337,25 @@ def main(argv=None):
         unknown = [m for m in args.metric.split(",") if m not in columns]
         if unknown:
             parser.error(f"--metric {','.join(unknown)}: not a column of {path} (columns: {', '.join(columns)})")
+        if seeds is not None:
+            record = json.loads((pathlib.Path(run_dir) / "config.json").read_text())
+            held = sorted({member["seed"] for member in record["members"]})
+            if not seeds & set(held):
+                parser.error(f"--seeds {args.seeds}: {run_dir} holds none of them "
+                             f"(its seeds: {', '.join(map(str, held))})")
     if not (args.out or args.allocation_table or args.score_table):
         parser.error("give --out FILE.png, --allocation_table FILE.md, --score_table FILE.md or several")
     if args.out:
-        plot(args.run_dirs, args.out, args.metric, args.against, args.pool, until)
+        plot(args.run_dirs, args.out, args.metric, args.against, args.pool, until, seeds)
         print(f"wrote {args.out}")
     if args.allocation_table:
-        pathlib.Path(args.allocation_table).write_text(allocation_table(args.run_dirs, args.pool, until))
+        pathlib.Path(args.allocation_table).write_text(allocation_table(args.run_dirs, args.pool, until, seeds))
         print(f"wrote {args.allocation_table}")
     if args.score_table:
         if at is None:
             total = json.loads((pathlib.Path(args.run_dirs[0]) / "config.json").read_text())["total_steps"]
             at = [fraction * total for fraction in (0.1, 0.25, 0.5, 0.75)]
-        tables = [score_table(args.run_dirs, at, args.last, m, args.pool, until) for m in args.metric.split(",")]
+        tables = [score_table(args.run_dirs, at, args.last, m, args.pool, until, seeds) for m in args.metric.split(",")]
         pathlib.Path(args.score_table).write_text("\n".join(tables))
         print(f"wrote {args.score_table}")
 

@@ -94,7 +94,7 @@ def test_suite_concurrent_part_runs_each_measurement_under_each_flag(tmp_path, m
         if script == "overlap.py":  # one loop failing leaves the others' figures
             return dict(device="X", per_iteration_ms=dict(physics=2.0, updates=2.5)), 1.0
         if script == "generation.py":  # the last flags change the final state
-            digest = "b" * 16 if xla_flags == suite.CONCURRENT_FLAGS[-1] else "a" * 16
+            digest = "b" * 16 if xla_flags == f"{suite.DETERMINISTIC} {suite.CONCURRENT_FLAGS[-1]}" else "a" * 16
             return dict(device="X", compile_s=50.0, env_steps_per_s=1500, env_steps=3000, state_sha256=digest), 1.0
         return dict(device="X", scan_steps_per_s=3000), 1.0
 
@@ -102,13 +102,15 @@ def test_suite_concurrent_part_runs_each_measurement_under_each_flag(tmp_path, m
     monkeypatch.setattr(sys, "argv", ["suite.py", "--parts", "concurrent", "--out", str(tmp_path)])
     suite.main()
     scripts = ("portfolio_update.py", "overlap.py", "generation.py")
-    expected = [(script, flags) for flags in suite.CONCURRENT_FLAGS for script in scripts]
-    expected.insert(3, ("generation.py", ""))  # default flags' generation run twice
+    # The generation runs add deterministic ops, and default flags' runs twice.
+    expected = [(script, f"{suite.DETERMINISTIC} {flags}".strip() if script == "generation.py" else flags)
+                for flags in suite.CONCURRENT_FLAGS for script in scripts]
+    expected.insert(3, ("generation.py", suite.DETERMINISTIC))
     assert calls == expected
     table = capsys.readouterr().out.split("| measurement (X) | figure |")[1]
     assert table.count("| 2.000 / 2.500 / failed ms |") == 3 and table.count("3,000 scan steps/s") == 3
-    assert f"Humanoid CERL generation, {suite.CONCURRENT} | compile 50.0 s" in table
-    assert "default flags, again | compile 50.0 s, then 1,500 env steps/s over 3,000 env steps, final state " \
+    assert f"Humanoid CERL generation, deterministic ops, {suite.CONCURRENT} | compile 50.0 s" in table
+    assert "deterministic ops, default flags, again | compile 50.0 s, then 1,500 env steps/s over 3,000 env steps, final state " \
            f"{'a' * 16}, the same as default flags' |" in table
     assert table.count(", the same as default flags'") == 2 and table.count("NOT the same") == 1
     assert len(json.loads((tmp_path / "results.json").read_text())["concurrent"]) == 10

@@ -406,12 +406,15 @@ def test_allocation_table_of_a_gamma_sweep_has_a_row_per_gamma_set(tmp_path):
         gammas=[[0.9, 0.99], [0.5, 0.6]]), config=dict(gammas=[0.9, 0.99]))))
     counts = [(3, 1), (1, 1), (1, 3)]  # each member's rollouts per learner at the end
     with open(run_dir / "metrics.csv", "w") as file:
-        file.write("member,generation,learner_count_0,learner_count_1\n")
-        file.writelines(f"{m},1,{a},{b}\n" for m, (a, b) in enumerate(counts))
+        file.write("member,seed,generation,learner_count_0,learner_count_1\n")
+        file.writelines(f"{m},{members[m]['seed']},1,{a},{b}\n" for m, (a, b) in enumerate(counts))
     lines = plot.allocation_table([run_dir]).splitlines()
     assert lines[0] == "| task | learner 0 | learner 1 |" and len(lines) == 4
     assert lines[2] == "| point (swept, gammas 0.9:0.99, 2 seed(s)) | 0.50 +- 0.25 | 0.50 +- 0.25 |"
     assert lines[3] == "| point (swept, gammas 0.5:0.6, 1 seed(s)) | 0.50 | 0.50 |"
+    # Only seed 2's member: one row, so the columns name its gammas.
+    assert plot.allocation_table([run_dir], seeds={2}).splitlines()[::2] == [
+        "| task | gamma 0.9 | gamma 0.99 |", "| point (swept, 1 seed(s)) | 0.25 | 0.75 |"]
 
 
 def _scores_run(run_dir, scores_by_member, steps_per_generation=100, total_steps=400):
@@ -422,9 +425,9 @@ def _scores_run(run_dir, scores_by_member, steps_per_generation=100, total_steps
     (run_dir / "config.json").write_text(json.dumps(dict(task="point", algo="ea", members=members, sweep={},
                                                          total_steps=total_steps, config=dict(gammas=[]))))
     with open(run_dir / "metrics.csv", "w") as file:
-        file.write("member,generation,env_steps,champion_steps,champion_score\n")
+        file.write("member,seed,generation,env_steps,champion_steps,champion_score\n")
         for m, scores in enumerate(scores_by_member):
-            file.writelines(f"{m},{g + 1},{(g + 1) * steps_per_generation},{g * steps_per_generation},{s}\n"
+            file.writelines(f"{m},{m},{g + 1},{(g + 1) * steps_per_generation},{g * steps_per_generation},{s}\n"
                             for g, s in enumerate(scores))
     return run_dir
 
@@ -463,8 +466,14 @@ def test_score_table_gives_mean_and_ci_over_seeds_at_env_steps_and_over_the_last
     assert plot.plot([untested], str(tmp_path / "untested.png")) == []
     assert "no seed has a tested generation" in capsys.readouterr().err
     assert plot.parse_steps("1.5M") == 1_500_000 and plot.parse_steps("250k") == 250_000
+    # --seeds keeps those seeds' members: seed 1's curve alone reads 30 at 150 env steps, and 90 over its last 2.
+    plot.main([str(run_dir), "--score_table", str(table), "--at", "150", "--last", "2", "--seeds", "1"])
+    assert table.read_text().splitlines()[2] == "| ea, 1 seed(s) | 30 | 90 |"
+    assert plot.plot([run_dir], str(tmp_path / "one.png"), "champion_score,env_steps", seeds={1}) == [
+        "ea: champion score, 1 seed(s)", "ea: env steps, 1 seed(s)"]
     for argv, named in ((["--at", "100,x"], "--at 100,x"), (["--until", "-1"], "--until -1"),
-                        (["--last", "0"], "--last 0")):
+                        (["--last", "0"], "--last 0"), (["--seeds", "7"], "holds none of them (its seeds: 0, 1, 2)"),
+                        (["--seeds", "1,x"], "--seeds 1,x: not a comma-separated list")):
         with pytest.raises(SystemExit):
             plot.main([str(run_dir), "--score_table", str(table)] + argv)
         assert named in capsys.readouterr().err
@@ -592,28 +601,44 @@ def test_devices_must_divide_the_sweep(tmp_path, capsys, no_execute):
     assert "--devices" in err and "evenly" in err
 
 
-def test_concurrent_kernels_adds_the_xla_flag_before_jax_starts(monkeypatch):
+def test_xla_switches_add_their_flags_before_jax_starts(monkeypatch):
     from jax._src import xla_bridge
 
     monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)  # as in a fresh process
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
-    experiment.use_concurrent_kernels()
+    parse = lambda *argv: flags.parser_for("point", 100).parse_args(list(argv))  # noqa: E731
+    experiment.use_xla_switches(parse())  # by default: concurrent kernels, XLA's own (faster) ops
     assert os.environ["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {flags.CONCURRENT_KERNELS}"
-    experiment.use_concurrent_kernels()  # already there: unchanged
-    assert os.environ["XLA_FLAGS"].count("scheduling_mode") == 1
+    experiment.use_xla_switches(parse("--concurrent_kernels", "true", "--deterministic_ops", "true"))
+    assert os.environ["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {flags.CONCURRENT_KERNELS} {flags.DETERMINISTIC_OPS}"
+    monkeypatch.setenv("XLA_FLAGS", "")
+    experiment.use_xla_switches(parse("--concurrent_kernels", "false"))
+    assert os.environ["XLA_FLAGS"] == ""
+    # Another scheduling mode in XLA_FLAGS: kept by default, a usage error where the switch is given.
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_command_buffer_scheduling_mode=LHS")
-    with pytest.raises(flags.UsageError, match="conflicts with XLA_FLAGS"):
-        experiment.use_concurrent_kernels()
-    # XLA accepts the flag where it does nothing (this CPU), so the switch is safe on any machine.
-    env = dict(os.environ, XLA_FLAGS=flags.CONCURRENT_KERNELS)
+    experiment.use_xla_switches(parse())
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_command_buffer_scheduling_mode=LHS"
+    with pytest.raises(flags.UsageError, match="conflicts with XLA_FLAGS.*scheduling_mode=LHS"):
+        experiment.use_xla_switches(parse("--concurrent_kernels", "true"))
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=false")
+    with pytest.raises(flags.UsageError, match="--deterministic_ops true conflicts"):
+        experiment.use_xla_switches(parse("--deterministic_ops", "true"))
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops")  # a bare boolean flag reads as true
+    assert experiment.add_xla_flag(flags.DETERMINISTIC_OPS, "--deterministic_ops true")
+    # XLA accepts both flags where they do nothing (this CPU), so the switches are safe on any machine.
+    env = dict(os.environ, XLA_FLAGS=f"{flags.CONCURRENT_KERNELS} {flags.DETERMINISTIC_OPS}")
     done = subprocess.run([sys.executable, "-c", "import jax; print(float(jax.numpy.ones(2).sum()))"], env=env,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "2.0", done.stderr
 
 
-def test_concurrent_kernels_after_jax_started_is_a_usage_error(tmp_path, monkeypatch, capsys):
+def test_xla_switches_after_jax_started(tmp_path, monkeypatch, capsys):
     jax.numpy.ones(1).block_until_ready()  # this process has started JAX
     monkeypatch.setenv("XLA_FLAGS", "")
-    with pytest.raises(SystemExit):
-        run_main(TINY + ["--run_dir", str(tmp_path / "r"), "--concurrent_kernels", "true"])
-    assert "before JAX has started" in capsys.readouterr().err and not (tmp_path / "r").exists()
+    for switch in ("--concurrent_kernels", "--deterministic_ops"):  # given: a usage error before anything runs
+        with pytest.raises(SystemExit):
+            run_main(TINY + ["--run_dir", str(tmp_path / "r"), switch, "true"])
+        assert "before JAX has started" in capsys.readouterr().err and not (tmp_path / "r").exists()
+    # The default of concurrent kernels cannot take effect any more, so it leaves XLA_FLAGS alone.
+    experiment.use_xla_switches(flags.parser_for("point", 100).parse_args([]))
+    assert os.environ["XLA_FLAGS"] == ""
