@@ -229,18 +229,19 @@ def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", po
 
 
 def allocation_rates(run_dir: pathlib.Path, until: float | None = None, seeds=None):
-    """{gammas: per-seed cumulative allocation rates}: each learner's share of all rollouts at the run's end
-    (or at `until`, as in `rows_by_member`), the members grouped by their learners' gammas (one group unless the
-    gammas were swept); `seeds` as in `rows_by_member`."""
+    """{(swept settings, gammas): per-seed cumulative allocation rates}: each learner's share of all rollouts at
+    the run's end (or at `until`, as in `rows_by_member`), the members grouped by their swept settings other
+    than gammas (as 'ucb_c=5.0', '' unless swept) and their learners' gammas; `seeds` as in `rows_by_member`."""
     record = json.loads((run_dir / "config.json").read_text())
     groups, rows = {}, rows_by_member(run_dir, until, seeds)
     for index, member in enumerate(record["members"]):
         if index not in rows:
             continue
         gammas = tuple(member.get("gammas", record["config"]["gammas"]))
+        settings = " ".join(f"{n}={v}" for n, v in member.items() if n not in ("seed", "gammas"))
         counts = np.array([float(rows[index][-1][f"learner_count_{i}"]) for i in range(len(gammas))])
-        groups.setdefault(gammas, []).append(counts / max(counts.sum(), 1))
-    return {gammas: np.array(rates) for gammas, rates in groups.items()}
+        groups.setdefault((settings, gammas), []).append(counts / max(counts.sum(), 1))
+    return {key: np.array(rates) for key, rates in groups.items()}
 
 
 def allocation_table(run_dirs, pool: bool = False, until: float | None = None, seeds=None) -> str:
@@ -256,24 +257,25 @@ def allocation_table(run_dirs, pool: bool = False, until: float | None = None, s
         groups = list(by_kind.values())
         for folders in groups:
             check_poolable(folders)
-    rows = []  # (task, folders, gammas, rates)
+    rows = []  # (task, folders, swept settings, gammas, rates)
     for folders in groups:
         joined = {}
         for run_dir in folders:
-            for gammas, rates in allocation_rates(run_dir, until, seeds).items():
-                joined.setdefault(gammas, []).append(rates)
+            for key, rates in allocation_rates(run_dir, until, seeds).items():
+                joined.setdefault(key, []).append(rates)
         task = json.loads((folders[0] / "config.json").read_text())["task"]
-        rows += [(task, folders, g, np.concatenate(r)) for g, r in joined.items() if g]
+        rows += [(task, folders, settings, g, np.concatenate(r)) for (settings, g), r in joined.items() if g]
     if not rows:
         return "\n"
-    same = len({gammas for _, _, gammas, _ in rows}) == 1
-    width = max(len(gammas) for _, _, gammas, _ in rows)
-    names = [f"gamma {g}" for g in rows[0][2]] if same else [f"learner {i}" for i in range(width)]
+    same = len({gammas for *_, gammas, _ in rows}) == 1
+    width = max(len(gammas) for *_, gammas, _ in rows)
+    names = [f"gamma {g}" for g in rows[0][3]] if same else [f"learner {i}" for i in range(width)]
     lines = ["| task | " + " | ".join(names) + " |", "| --- |" + " --- |" * width]
-    for task, folders, gammas, rates in rows:
+    for task, folders, settings, gammas, rates in rows:
         cells = [f"{m:.2f}" + (f" +- {s:.2f}" if len(rates) > 1 else "") for m, s in zip(rates.mean(0), rates.std(0))]
         cells += [""] * (width - len(gammas))
-        where = " + ".join(d.name for d in folders) + ("" if same else ", gammas " + ":".join(map(str, gammas)))
+        where = " + ".join(d.name for d in folders) + (f", {settings}" if settings else "") + (
+            "" if same else ", gammas " + ":".join(map(str, gammas)))
         lines.append(f"| {task} ({where}, {len(rates)} seed(s)) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

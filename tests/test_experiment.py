@@ -317,20 +317,25 @@ def test_plot(full_run, tmp_path):
         "learner test 1"
     with pytest.raises(SystemExit):
         plot.main([str(full_run[0]), "--out", str(out), "--metric", "champion_scor"])
-    # The allocation table: each learner's share of all rollouts at the end, from the learner_count columns.
-    ((gammas, rates),) = plot.allocation_rates(full_run[0]).items()
+    # The allocation table: each learner's share of all rollouts at the end, from the learner_count columns, a
+    # row per swept c (the members of seeds 1 and 2 with c = 0, and those with c = 5).
+    rates_by = plot.allocation_rates(full_run[0])
+    assert [settings for settings, _ in rates_by] == ["ucb_c=0.0", "ucb_c=5.0"]
+    gammas = next(iter(rates_by))[1]
     last = {}
     with open(full_run[0] / "metrics.csv") as file:
         for row in csv.DictReader(file):
-            last[row["member"]] = [int(row[f"learner_count_{i}"]) for i in range(len(gammas))]
-    expected = np.array([np.array(c) / sum(c) for c in last.values()])
-    np.testing.assert_allclose(rates, expected)
-    np.testing.assert_allclose(rates.sum(1), 1.0)
+            last[int(row["member"])] = [int(row[f"learner_count_{i}"]) for i in range(len(gammas))]
     table = tmp_path / "allocation.md"
     plot.main([str(full_run[0]), "--allocation_table", str(table)])
-    text = table.read_text()
-    assert text.splitlines()[0].count("gamma") == len(gammas)
-    assert f"{expected.mean(0)[0]:.2f} +- {expected.std(0)[0]:.2f}" in text
+    lines = table.read_text().splitlines()
+    assert lines[0].count("gamma") == len(gammas) and len(lines) == 4
+    for (settings, _), rates, line in zip(rates_by, rates_by.values(), lines[2:]):
+        members = [i for i, m in enumerate(record["members"]) if f"ucb_c={m['ucb_c']}" == settings]
+        expected = np.array([np.array(last[i]) / sum(last[i]) for i in members])
+        np.testing.assert_allclose(rates, expected)
+        np.testing.assert_allclose(rates.sum(1), 1.0)
+        assert f"{settings}, 2 seed(s)" in line and f"{expected.mean(0)[0]:.2f} +- {expected.std(0)[0]:.2f}" in line
 
 
 def _copy_run(source, target, seeds=None, **config_changes):
@@ -389,7 +394,7 @@ def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_pa
     out = tmp_path / "pooled.png"
     plot.main([str(first), str(second), "--pool", "--out", str(out), "--allocation_table", str(table)])
     rows = table.read_text().splitlines()[2:]
-    assert len(rows) == 1 and "run + second, 8 seed(s)" in rows[0]
+    assert len(rows) == 2 and "(run + second, ucb_c=0.0, 4 seed(s))" in rows[0] and "ucb_c=5.0, 4 seed(s)" in rows[1]
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert plot.run_label(dict(algo="td3", config=dict(gammas=[0.997]))) == "td3 gamma=0.997"
     assert plot.run_label(dict(algo="td3", td3_episodes=10, config=dict(gammas=[0.9]))) == "td3 gamma=0.9 episodes=10"
