@@ -15,14 +15,12 @@ import time
 import jax
 import numpy as np
 import tqdm
-from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
 import envs
-from cerl_jax import __version__, baselines, cerl, distribute, sweep
+from cerl_jax import __version__, baselines, cerl, distribute, sweep, xla_setup
 from cerl_jax.config import CERLConfig
-from cerl_jax.flags import (CONCURRENT_KERNELS, CONTROL_DEFAULTS, DEFAULT_COMPILATION_CACHE, DEFAULT_SEEDS,
-                            DETERMINISTIC_OPS, SMALL, UsageError, active_presets, config_from_args, parse_sweep,
-                            parser_for)
+from cerl_jax.flags import (CONTROL_DEFAULTS, DEFAULT_SEEDS, SMALL, UsageError, active_presets, config_from_args,
+                            parse_sweep, parser_for)
 from cerl_jax.run_folder import (CheckpointError, MetricsLog, checkpoint_manager, latest_checkpoint, restore_latest,
                                  save_checkpoint, swept_cell, write_champion, write_json)
 
@@ -262,7 +260,7 @@ def _distinct_buffers(tree):
     def distinct(x):
         pointer = x.addressable_shards[0].data.unsafe_buffer_pointer()
         if pointer in seen:
-            return jnp.copy(x)
+            return jax.numpy.copy(x)
         seen.add(pointer)
         return x
 
@@ -419,49 +417,6 @@ def execute(plan: Plan) -> dict:
     return summary
 
 
-def use_compilation_cache(folder: str | None):
-    """Keeps compiled programs in `folder` (None: $CERL_JAX_COMPILATION_CACHE or the default; "off": none)."""
-    folder = folder or os.environ.get("CERL_JAX_COMPILATION_CACHE") or DEFAULT_COMPILATION_CACHE
-    path = None if folder == "off" else str(pathlib.Path(folder).expanduser())
-    if jax.config.jax_compilation_cache_dir != path:
-        jax_cache.set_cache_dir(path)
-        jax_cache.reset_cache()  # takes effect even after earlier compilations in this process
-    return path
-
-
-def add_xla_flag(flag: str, switch: str, required: bool = True) -> bool:
-    """Adds `flag` (--NAME=VALUE) to XLA_FLAGS, which JAX reads when it starts; returns whether it is in effect.
-
-    Where XLA_FLAGS sets NAME otherwise or JAX has already started, `required` makes that a UsageError naming
-    `switch`; else XLA_FLAGS is left as it is."""
-    name = flag.partition("=")[0]
-    flags = os.environ.get("XLA_FLAGS", "")
-    given = [f if "=" in f else f"{f}=true" for f in flags.split() if f.partition("=")[0] == name]
-    if given:
-        if given[-1] == flag:
-            return True
-        if required:
-            raise UsageError(f"{switch} conflicts with XLA_FLAGS={flags!r}, which sets {given[-1]}")
-        return False
-    from jax._src import xla_bridge  # no public way to ask whether JAX has started; without it, no check
-    if getattr(xla_bridge, "backends_are_initialized", lambda: False)():
-        if required:
-            raise UsageError(f"{switch} must be given before JAX has started (this process already used a device); "
-                             f"set XLA_FLAGS='{flag}' before starting Python instead")
-        return False
-    os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
-    return True
-
-
-def use_xla_switches(args):
-    """Puts --concurrent_kernels (on unless false, and required only where given) and --deterministic_ops into
-    XLA_FLAGS before JAX starts."""
-    if args.concurrent_kernels is not False:
-        add_xla_flag(CONCURRENT_KERNELS, "--concurrent_kernels true", required=args.concurrent_kernels is True)
-    if args.deterministic_ops:
-        add_xla_flag(DETERMINISTIC_OPS, "--deterministic_ops true")
-
-
 def run(args) -> dict:
     """Checks and then runs the experiment that parsed `args` describe."""
     return execute(prepare(args))
@@ -472,7 +427,7 @@ def main(task_name: str, total_steps: int, description: str | None = None, prese
     parser = parser_for(task_name, total_steps, description, presets)
     args = parser.parse_args(argv)
     try:
-        use_xla_switches(args)
+        xla_setup.use_xla_switches(args)
     except UsageError as error:
         parser.error(str(error))
     given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
@@ -487,7 +442,7 @@ def main(task_name: str, total_steps: int, description: str | None = None, prese
         plan = prepare(args)
     except UsageError as error:
         parser.error(str(error))
-    use_compilation_cache(args.compilation_cache)
+    xla_setup.use_compilation_cache(args.compilation_cache)
     try:
         return execute(plan)
     except (NonFiniteError, CheckpointError) as error:

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from cerl_jax import experiment, flags, run_folder
+from cerl_jax import experiment, flags, run_folder, xla_setup
 from cerl_jax.config import CERLConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -171,8 +171,8 @@ def test_run_folder_contents(full_run):
     assert len(set(own)) > 1 and max(own) == generations and len(rows) == sum(own)
 
     events = scalar_events(run_dir / "tb")
-    assert {(f"champion_score/m3_seed2_ucb_c5.0", g) for g in range(1, own[3] + 1)} <= events
-    assert not {(f"champion_score/m3_seed2_ucb_c5.0", g) for g in range(own[3] + 1, generations + 1)} & events
+    assert {("champion_score/m3_seed2_ucb_c5.0", g) for g in range(1, own[3] + 1)} <= events
+    assert not {("champion_score/m3_seed2_ucb_c5.0", g) for g in range(own[3] + 1, generations + 1)} & events
 
     champion = flax.serialization.msgpack_restore((run_dir / "best_champion.msgpack").read_bytes())
     assert champion["score"] == pytest.approx(summary["best_score"])
@@ -218,7 +218,7 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch
     try:
         summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET), "--compilation_cache", str(cache)])
     finally:
-        experiment.use_compilation_cache("off")
+        xla_setup.use_compilation_cache("off")
     # Members that held at the first budget carry on from where they were: the same rows, in another order.
     by_member = lambda path: sorted(path.read_text().splitlines(), key=lambda line: line.split(",")[:1])
     assert by_member(run_dir / "metrics.csv") == by_member(full_dir / "metrics.csv")
@@ -612,24 +612,24 @@ def test_xla_switches_add_their_flags_before_jax_starts(monkeypatch):
     monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)  # as in a fresh process
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
     parse = lambda *argv: flags.parser_for("point", 100).parse_args(list(argv))  # noqa: E731
-    experiment.use_xla_switches(parse())  # by default: concurrent kernels, XLA's own (faster) ops
+    xla_setup.use_xla_switches(parse())  # by default: concurrent kernels, XLA's own (faster) ops
     assert os.environ["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {flags.CONCURRENT_KERNELS}"
-    experiment.use_xla_switches(parse("--concurrent_kernels", "true", "--deterministic_ops", "true"))
+    xla_setup.use_xla_switches(parse("--concurrent_kernels", "true", "--deterministic_ops", "true"))
     assert os.environ["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {flags.CONCURRENT_KERNELS} {flags.DETERMINISTIC_OPS}"
     monkeypatch.setenv("XLA_FLAGS", "")
-    experiment.use_xla_switches(parse("--concurrent_kernels", "false"))
+    xla_setup.use_xla_switches(parse("--concurrent_kernels", "false"))
     assert os.environ["XLA_FLAGS"] == ""
     # Another scheduling mode in XLA_FLAGS: kept by default, a usage error where the switch is given.
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_command_buffer_scheduling_mode=LHS")
-    experiment.use_xla_switches(parse())
+    xla_setup.use_xla_switches(parse())
     assert os.environ["XLA_FLAGS"] == "--xla_gpu_command_buffer_scheduling_mode=LHS"
     with pytest.raises(flags.UsageError, match="conflicts with XLA_FLAGS.*scheduling_mode=LHS"):
-        experiment.use_xla_switches(parse("--concurrent_kernels", "true"))
+        xla_setup.use_xla_switches(parse("--concurrent_kernels", "true"))
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=false")
     with pytest.raises(flags.UsageError, match="--deterministic_ops true conflicts"):
-        experiment.use_xla_switches(parse("--deterministic_ops", "true"))
+        xla_setup.use_xla_switches(parse("--deterministic_ops", "true"))
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops")  # a bare boolean flag reads as true
-    assert experiment.add_xla_flag(flags.DETERMINISTIC_OPS, "--deterministic_ops true")
+    assert xla_setup.add_xla_flag(flags.DETERMINISTIC_OPS, "--deterministic_ops true")
     # XLA accepts both flags where they do nothing (this CPU), so the switches are safe on any machine.
     env = dict(os.environ, XLA_FLAGS=f"{flags.CONCURRENT_KERNELS} {flags.DETERMINISTIC_OPS}")
     done = subprocess.run([sys.executable, "-c", "import jax; print(float(jax.numpy.ones(2).sum()))"], env=env,
@@ -645,5 +645,14 @@ def test_xla_switches_after_jax_started(tmp_path, monkeypatch, capsys):
             run_main(TINY + ["--run_dir", str(tmp_path / "r"), switch, "true"])
         assert "before JAX has started" in capsys.readouterr().err and not (tmp_path / "r").exists()
     # The default of concurrent kernels cannot take effect any more, so it leaves XLA_FLAGS alone.
-    experiment.use_xla_switches(flags.parser_for("point", 100).parse_args([]))
+    xla_setup.use_xla_switches(flags.parser_for("point", 100).parse_args([]))
     assert os.environ["XLA_FLAGS"] == ""
+
+
+def test_distinct_buffers_copies_a_leaf_whose_buffer_another_holds():
+    shared, other = jax.numpy.arange(4.0), jax.numpy.ones(3)
+    tree = dict(a=shared, b=shared, c=other)  # a and b are one buffer: donating the tree would donate it twice
+    out = experiment._distinct_buffers(tree)
+    pointers = [x.addressable_shards[0].data.unsafe_buffer_pointer() for x in jax.tree.leaves(out)]
+    assert len(set(pointers)) == 3 and out["a"] is shared and out["c"] is other
+    np.testing.assert_array_equal(out["b"], shared)

@@ -187,7 +187,7 @@ def test_train_runs_traced_number_of_cycles_and_vmaps_over_seeds():
 def plain_td3_step(p, batch, noise_key, gamma, do_actor, config):
     """Straightforward TD3 step on unstacked networks: separate critics, one optax Adam per network."""
     import optax
-    actor_m, critic_m = NETS.actor, NETS.critic
+    critic_m = NETS.critic
     act = lambda params, s: NETS.act(params, s)
     q = lambda params, s, a: critic_m.apply(params, jnp.concatenate([s, a], -1))[..., 0]
     half = (HIGH - LOW) / 2
