@@ -63,16 +63,20 @@ def run_label(record: dict) -> str:
     return record["algo"]
 
 
+def swept_settings(record: dict, row: dict, leave_out=()) -> list:
+    """A member's swept settings as 'name=value' (e.g. 'ucb_c=5.0'), read from one of its metrics.csv rows."""
+    return [f"{name}={row[name]}" for name in record.get("sweep", {}) if name not in leave_out]
+
+
 def load_curves(run_dir: pathlib.Path, metric: str, against: str = "steps", until: float | None = None,
                 seeds=None):
     """{label: [(x, values) per seed]} of one run folder, x in env steps or (`against="time"`) seconds;
     sweep values join the algo in the label; `until` and `seeds` as in `rows_by_member`."""
     record = json.loads((run_dir / "config.json").read_text())
-    swept = list(record.get("sweep", {}))
     x, curves = x_column(metric), {}
     elapsed = elapsed_by_generation(run_dir) if against == "time" else None
     for rows in rows_by_member(run_dir, until, seeds).values():
-        label = " ".join([run_label(record), *(f"{n}={rows[0][n]}" for n in swept)])
+        label = " ".join([run_label(record), *swept_settings(record, rows[0])])
         values = np.array([float(r[metric]) for r in rows])
         if elapsed is None:
             steps = np.array([float(r[x]) for r in rows])
@@ -238,7 +242,7 @@ def allocation_rates(run_dir: pathlib.Path, until: float | None = None, seeds=No
         if index not in rows:
             continue
         gammas = tuple(member.get("gammas", record["config"]["gammas"]))
-        settings = " ".join(f"{n}={v}" for n, v in member.items() if n not in ("seed", "gammas"))
+        settings = " ".join(swept_settings(record, rows[index][0], leave_out=("gammas",)))
         counts = np.array([float(rows[index][-1][f"learner_count_{i}"]) for i in range(len(gammas))])
         groups.setdefault((settings, gammas), []).append(counts / max(counts.sum(), 1))
     return {key: np.array(rates) for key, rates in groups.items()}
