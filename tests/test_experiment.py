@@ -218,7 +218,7 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch
     try:
         summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET), "--compilation_cache", str(cache)])
     finally:
-        xla_setup.use_compilation_cache("off")
+        xla_setup.use_compilation_cache(None)  # back to the suite's folder
     # Members that held at the first budget carry on from where they were: the same rows, in another order.
     by_member = lambda path: sorted(path.read_text().splitlines(), key=lambda line: line.split(",")[:1])
     assert by_member(run_dir / "metrics.csv") == by_member(full_dir / "metrics.csv")
