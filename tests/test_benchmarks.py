@@ -1,4 +1,4 @@
-"""Benchmark helpers: the kernel profile's arithmetic, the phase timings' never-ending task and the overlap loops."""
+"""Benchmark helpers: the kernel profile's arithmetic, the lockstep cost model, the phase timings' never-ending task and the overlap loops."""
 import gzip
 import json
 import pathlib
@@ -12,6 +12,7 @@ import envs
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 import kernels  # noqa: E402
+import lockstep  # noqa: E402
 import overlap  # noqa: E402
 import phases  # noqa: E402
 import suite  # noqa: E402
@@ -133,3 +134,25 @@ def test_phases_time_every_phase_of_a_generation_of_full_episodes(capsys):
     assert all(f"{name}: " in printed for name in names)
     rows = phases.table(result).splitlines()
     assert len(rows) == 2 + len(names) and rows[2 + names.index("whole generation")].endswith("| 100% |")
+
+
+def _run_folder(path, steps_by_seed, elapsed):
+    path.mkdir()
+    rows = [f"{seed},{g},{n}" for seed, steps in steps_by_seed.items() for g, n in steps.items()]
+    (path / "metrics.csv").write_text("seed,generation,generation_steps\n" + "\n".join(rows) + "\n")
+    (path / "timing.csv").write_text("generation,elapsed_s\n" + "".join(f"{g},{t}\n" for g, t in enumerate(elapsed, 1)))
+    return str(path)
+
+
+def test_lockstep_fits_one_member_and_prices_a_group_by_its_busiest_member(tmp_path):
+    steps = {1: 100, 2: 300, 3: 200, 4: 600, 5: 400}
+    elapsed = np.cumsum([50.0] + [0.5 + 0.002 * steps[g] for g in range(2, 6)])  # the first holds the compile
+    a, b = lockstep.fit_cost(_run_folder(tmp_path / "one", {7: steps}, elapsed))
+    np.testing.assert_allclose([a, b], [0.5, 0.002], rtol=1e-6)
+    short, long = {1: 10, 2: 10}, {1: 20}
+    assert lockstep.lockstep_seconds([short, long], 1.0, 0.1) == 2 * 1.0 + 0.1 * (20 + 10)
+    alone = ((2 * 1.0 + 0.1 * 20) + (1.0 + 0.1 * 20)) / 2
+    np.testing.assert_allclose(lockstep.group_ratios([short, long], 2, 1.0, 0.1), [5.0 / alone])
+    np.testing.assert_allclose(lockstep.group_ratios([steps, dict(steps)], 2, a, b), [1.0])
+    pair = _run_folder(tmp_path / "pair", {1: short, 2: long}, [9.0, 10.0])
+    assert sorted(lockstep.member_steps(pair).values(), key=len) == [long, short]

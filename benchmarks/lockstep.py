@@ -1,0 +1,86 @@
+"""What vmapped members cost through lockstep alone: a generation of members run together lasts as long as its
+busiest member's, and the group runs until its slowest member has finished.
+
+Fits one member's generation wall-clock as a + b * its env steps (`timing.csv` against `metrics.csv` of a
+one-member run), then prices groups of the given runs' members, their generations run together, against one
+member alone. Reads only the run folders' CSVs, so it needs no accelerator."""
+import argparse
+import collections
+import csv
+import itertools
+import pathlib
+
+import numpy as np
+
+
+def member_steps(run_dir) -> dict[str, dict[int, int]]:
+    """Each member's env steps per generation (`generation_steps`), keyed by 'RUN_DIR:seed'."""
+    steps = collections.defaultdict(dict)
+    with open(pathlib.Path(run_dir) / "metrics.csv", newline="") as file:
+        for row in csv.DictReader(file):
+            steps[f"{run_dir}:{row['seed']}"][int(row["generation"])] = int(row["generation_steps"])
+    return dict(steps)
+
+
+def generation_seconds(run_dir) -> dict[int, float]:
+    """Each generation's wall-clock from `timing.csv`; the first, which holds the compile, is left out."""
+    with open(pathlib.Path(run_dir) / "timing.csv", newline="") as file:
+        elapsed = {int(row["generation"]): float(row["elapsed_s"]) for row in csv.DictReader(file)}
+    return {g: elapsed[g] - elapsed[g - 1] for g in elapsed if g - 1 in elapsed}
+
+
+def busiest(sequences, generation: int) -> int:
+    """The most env steps any member took in `generation` (members already finished count none)."""
+    return max(steps.get(generation, 0) for steps in sequences)
+
+
+def fit_cost(run_dir) -> tuple[float, float]:
+    """(a, b): least-squares fit of a generation's seconds as a + b * the busiest member's env steps."""
+    sequences, seconds = list(member_steps(run_dir).values()), generation_seconds(run_dir)
+    generations = sorted(seconds)
+    steps = np.array([busiest(sequences, g) for g in generations], float)
+    design = np.stack([np.ones_like(steps), steps], axis=1)
+    (a, b), *_ = np.linalg.lstsq(design, np.array([seconds[g] for g in generations]), rcond=None)
+    return float(a), float(b)
+
+
+def lockstep_seconds(sequences, a: float, b: float) -> float:
+    """Modelled wall-clock of `sequences` run as one program, generation by generation, until all have ended."""
+    last = max(max(steps) for steps in sequences)
+    return sum(a + b * busiest(sequences, g) for g in range(1, last + 1))
+
+
+def group_ratios(sequences, size: int, a: float, b: float) -> list[float]:
+    """Each group of `size` members: its lockstep seconds over the mean seconds of one member alone."""
+    alone = np.mean([lockstep_seconds([s], a, b) for s in sequences])
+    return [lockstep_seconds(group, a, b) / alone for group in itertools.combinations(sequences, size)]
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("run_dirs", nargs="+", help="run folders whose members are grouped")
+    p.add_argument("--model", required=True, help="a one-member run folder whose timing gives a and b")
+    p.add_argument("--sizes", default="2,3,5", help="group sizes to price")
+    args = p.parse_args()
+    a, b = fit_cost(args.model)
+    print(f"cost model from {args.model}: {a:.3f} s + {b * 1e3:.3f} ms per env step of the busiest member")
+    sequences = [s for run in args.run_dirs for s in member_steps(run).values()]
+    print("| members run together | groups | lockstep alone, times one member (mean, min-max) |")
+    print("| --- | --- | --- |")
+    for size in (int(n) for n in args.sizes.split(",")):
+        if size <= len(sequences):
+            r = group_ratios(sequences, size, a, b)
+            print(f"| {size} | {len(r)} | {np.mean(r):.2f} ({min(r):.2f}-{max(r):.2f}) |")
+    for run in args.run_dirs:
+        members = list(member_steps(run).values())
+        if len(members) < 2 or not (pathlib.Path(run) / "timing.csv").exists():
+            continue
+        seconds = generation_seconds(run)
+        if seconds:
+            modelled = sum(a + b * busiest(members, g) for g in seconds)
+            print(f"{run}: {len(members)} members measured {sum(seconds.values()):.0f} s against {modelled:.0f} s "
+                  f"modelled by lockstep alone ({sum(seconds.values()) / modelled:.2f}x: the vmapped computation)")
+
+
+if __name__ == "__main__":
+    main()
