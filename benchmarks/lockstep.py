@@ -44,10 +44,14 @@ def fit_cost(run_dir) -> tuple[float, float]:
     return float(a), float(b)
 
 
+def priced_seconds(sequences, generations, a: float, b: float) -> float:
+    """Modelled wall-clock of `generations` of `sequences` run as one program, each priced by its busiest member."""
+    return sum(a + b * busiest(sequences, g) for g in generations)
+
+
 def lockstep_seconds(sequences, a: float, b: float) -> float:
     """Modelled wall-clock of `sequences` run as one program, generation by generation, until all have ended."""
-    last = max(max(steps) for steps in sequences)
-    return sum(a + b * busiest(sequences, g) for g in range(1, last + 1))
+    return priced_seconds(sequences, range(1, max(max(steps) for steps in sequences) + 1), a, b)
 
 
 def group_ratios(sequences, size: int, a: float, b: float) -> list[float]:
@@ -64,20 +68,20 @@ def main():
     args = p.parse_args()
     a, b = fit_cost(args.model)
     print(f"cost model from {args.model}: {a:.3f} s + {b * 1e3:.3f} ms per env step of the busiest member")
-    sequences = [s for run in args.run_dirs for s in member_steps(run).values()]
+    runs = {run: list(member_steps(run).values()) for run in args.run_dirs}
+    sequences = [s for members in runs.values() for s in members]
     print("| members run together | groups | lockstep alone, times one member (mean, min-max) |")
     print("| --- | --- | --- |")
     for size in (int(n) for n in args.sizes.split(",")):
         if size <= len(sequences):
             r = group_ratios(sequences, size, a, b)
             print(f"| {size} | {len(r)} | {np.mean(r):.2f} ({min(r):.2f}-{max(r):.2f}) |")
-    for run in args.run_dirs:
-        members = list(member_steps(run).values())
+    for run, members in runs.items():
         if len(members) < 2 or not (pathlib.Path(run) / "timing.csv").exists():
             continue
         seconds = generation_seconds(run)
         if seconds:
-            modelled = sum(a + b * busiest(members, g) for g in seconds)
+            modelled = priced_seconds(members, seconds, a, b)
             print(f"{run}: {len(members)} members measured {sum(seconds.values()):.0f} s against {modelled:.0f} s "
                   f"modelled by lockstep alone ({sum(seconds.values()) / modelled:.2f}x: the vmapped computation)")
 

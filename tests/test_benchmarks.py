@@ -1,4 +1,5 @@
-"""Benchmark helpers: the kernel profile's arithmetic, the lockstep cost model, the phase timings' never-ending task and the overlap loops."""
+"""Benchmark helpers: the kernel profile's arithmetic, the lockstep cost model, the phase timings' never-ending
+task and the overlap loops."""
 import gzip
 import json
 import pathlib
@@ -140,7 +141,8 @@ def _run_folder(path, steps_by_seed, elapsed):
     path.mkdir()
     rows = [f"{seed},{g},{n}" for seed, steps in steps_by_seed.items() for g, n in steps.items()]
     (path / "metrics.csv").write_text("seed,generation,generation_steps\n" + "\n".join(rows) + "\n")
-    (path / "timing.csv").write_text("generation,elapsed_s\n" + "".join(f"{g},{t}\n" for g, t in enumerate(elapsed, 1)))
+    timing = "".join(f"{g},{t}\n" for g, t in enumerate(elapsed, 1))
+    (path / "timing.csv").write_text("generation,elapsed_s\n" + timing)
     return str(path)
 
 
