@@ -3,7 +3,8 @@ busiest member's, and the group runs until its slowest member has finished.
 
 Fits one member's generation wall-clock as a + b * its env steps (`timing.csv` against `metrics.csv` of a
 one-member run), then prices groups of the given runs' members, their generations run together, against one
-member alone. Reads only the run folders' CSVs, so it needs no accelerator."""
+member alone, and against members that each keep their own generations (out of step). Reads only the run
+folders' CSVs, so it needs no accelerator."""
 import argparse
 import collections
 import csv
@@ -54,10 +55,20 @@ def lockstep_seconds(sequences, a: float, b: float) -> float:
     return priced_seconds(sequences, range(1, max(max(steps) for steps in sequences) + 1), a, b)
 
 
-def group_ratios(sequences, size: int, a: float, b: float) -> list[float]:
-    """Each group of `size` members: its lockstep seconds over the mean seconds of one member alone."""
+def out_of_step_seconds(sequences, a: float, b: float) -> tuple[float, float]:
+    """Modelled wall-clock of `sequences` as one program whose members keep their own generations: (at best) the
+    slowest member's own seconds, and (at worst) its steps' seconds with the fixed a paid at every member's
+    generation, as when each member's generation end stops all of them."""
+    best = max(lockstep_seconds([s], a, b) for s in sequences)
+    worst = max(b * sum(s.values()) for s in sequences) + a * sum(max(s) for s in sequences)
+    return best, worst
+
+
+def group_ratios(sequences, size: int, a: float, b: float, price=lockstep_seconds) -> list:
+    """Each group of `size` members: its `price` (default: lockstep seconds) over the mean seconds of one member
+    alone."""
     alone = np.mean([lockstep_seconds([s], a, b) for s in sequences])
-    return [lockstep_seconds(group, a, b) / alone for group in itertools.combinations(sequences, size)]
+    return [np.divide(price(group, a, b), alone) for group in itertools.combinations(sequences, size)]
 
 
 def main():
@@ -70,12 +81,14 @@ def main():
     print(f"cost model from {args.model}: {a:.3f} s + {b * 1e3:.3f} ms per env step of the busiest member")
     runs = {run: list(member_steps(run).values()) for run in args.run_dirs}
     sequences = [s for members in runs.values() for s in members]
-    print("| members run together | groups | lockstep alone, times one member (mean, min-max) |")
-    print("| --- | --- | --- |")
+    print("| members run together | groups | lockstep alone, times one member (mean, min-max) "
+          "| out of step, times one member (mean at best - at worst) |")
+    print("| --- | --- | --- | --- |")
     for size in (int(n) for n in args.sizes.split(",")):
         if size <= len(sequences):
             r = group_ratios(sequences, size, a, b)
-            print(f"| {size} | {len(r)} | {np.mean(r):.2f} ({min(r):.2f}-{max(r):.2f}) |")
+            best, worst = np.mean(group_ratios(sequences, size, a, b, out_of_step_seconds), axis=0)
+            print(f"| {size} | {len(r)} | {np.mean(r):.2f} ({min(r):.2f}-{max(r):.2f}) | {best:.2f} - {worst:.2f} |")
     for run, members in runs.items():
         if len(members) < 2 or not (pathlib.Path(run) / "timing.csv").exists():
             continue

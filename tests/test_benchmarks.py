@@ -158,3 +158,14 @@ def test_lockstep_fits_one_member_and_prices_a_group_by_its_busiest_member(tmp_p
     np.testing.assert_allclose(lockstep.group_ratios([steps, dict(steps)], 2, a, b), [1.0])
     pair = _run_folder(tmp_path / "pair", {1: short, 2: long}, [9.0, 10.0])
     assert sorted(lockstep.member_steps(pair).values(), key=len) == [long, short]
+
+
+def test_out_of_step_members_cost_the_slowest_alone_at_best_and_every_generation_end_at_worst():
+    short, long = {1: 10, 2: 10}, {1: 20}  # alone: 2 * 1.0 + 0.1 * 20 = 4.0 and 1.0 + 0.1 * 20 = 3.0 seconds
+    best, worst = lockstep.out_of_step_seconds([short, long], 1.0, 0.1)
+    assert best == 4.0
+    assert worst == 0.1 * 20 + 1.0 * (2 + 1)  # steps overlapped, the fixed part paid at all three generation ends
+    ratios = lockstep.group_ratios([short, long], 2, 1.0, 0.1, lockstep.out_of_step_seconds)
+    np.testing.assert_allclose(ratios, [[4.0 / 3.5, 5.0 / 3.5]])
+    same = {1: 30, 2: 40}
+    assert lockstep.out_of_step_seconds([same, dict(same)], 1.0, 0.1)[0] == lockstep.lockstep_seconds([same], 1.0, 0.1)
