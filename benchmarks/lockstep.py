@@ -45,6 +45,25 @@ def fit_cost(run_dir) -> tuple[float, float]:
     return float(a), float(b)
 
 
+def fit_full_loops(run_dir, min_return: float) -> tuple[float, float, int, float]:
+    """(a, b, generations, RMS error) of the fit over the generations whose rollout loop ran to the episode
+    limit, taken to be those in which some episode returned at least `min_return`: a is then that loop's cost."""
+    names = ("pop_max", "champion_score", "learner_test_", "learner_rollout_return_")
+    best = collections.defaultdict(lambda: -np.inf)
+    with open(pathlib.Path(run_dir) / "metrics.csv", newline="") as file:
+        for row in csv.DictReader(file):
+            g = int(row["generation"])
+            best[g] = max(best[g], np.nanmax([float(v) for k, v in row.items() if k.startswith(names)]))
+    sequences, seconds = list(member_steps(run_dir).values()), generation_seconds(run_dir)
+    full = [g for g in sorted(seconds) if best[g] >= min_return]
+    if len(full) < 2:
+        raise SystemExit(f"{run_dir}: {len(full)} generations with a return of {min_return:g} or more; need 2")
+    design = np.stack([np.ones(len(full)), [busiest(sequences, g) for g in full]], axis=1)
+    measured = np.array([seconds[g] for g in full])
+    (a, b), *_ = np.linalg.lstsq(design, measured, rcond=None)
+    return float(a), float(b), len(full), float(np.sqrt(np.mean((design @ (a, b) - measured) ** 2)))
+
+
 def priced_seconds(sequences, generations, a: float, b: float) -> float:
     """Modelled wall-clock of `generations` of `sequences` run as one program, each priced by its busiest member."""
     return sum(a + b * busiest(sequences, g) for g in generations)
@@ -76,9 +95,16 @@ def main():
     p.add_argument("run_dirs", nargs="+", help="run folders whose members are grouped")
     p.add_argument("--model", required=True, help="a one-member run folder whose timing gives a and b")
     p.add_argument("--sizes", default="2,3,5", help="group sizes to price")
+    p.add_argument("--full_loop_return", type=float, metavar="R",
+                   help="also fit the model's generations in which some episode returned R or more "
+                        "(their rollout loops ran to the episode limit)")
     args = p.parse_args()
     a, b = fit_cost(args.model)
     print(f"cost model from {args.model}: {a:.3f} s + {b * 1e3:.3f} ms per env step of the busiest member")
+    if args.full_loop_return is not None:
+        full_a, full_b, count, error = fit_full_loops(args.model, args.full_loop_return)
+        print(f"its {count} generations with a return of {args.full_loop_return:g} or more: {full_a:.3f} s + "
+              f"{full_b * 1e3:.3f} ms per env step (RMS error {error * 1e3:.0f} ms)")
     runs = {run: list(member_steps(run).values()) for run in args.run_dirs}
     sequences = [s for members in runs.values() for s in members]
     print("| members run together | groups | lockstep alone, times one member (mean, min-max) "

@@ -55,6 +55,7 @@ class Metrics:
     generation: jax.Array
     env_steps: jax.Array
     generation_steps: jax.Array
+    rollout_steps: jax.Array  # steps of the generation's rollout loops (each runs to its batch's longest episode)
     champion_score: jax.Array  # mean test return of the champion tested this generation
     champion_steps: jax.Array  # env steps when that champion was selected (its x-axis in plots)
     pop_max: jax.Array
@@ -291,6 +292,7 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False, starts=No
                    cycles)
     fitness = episodes.returns[:k]
     generation_steps = jnp.sum(episodes.lengths[:k + b])
+    rollout_steps = episodes.loop_steps
     if config.concurrent_test:
         scores = episodes.returns[k + b:].reshape(n_tested, n_test).mean(axis=1)
         tested_at = state.env_steps
@@ -321,9 +323,10 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False, starts=No
 
     if not config.concurrent_test:
         # Test this generation's champion and the updated learner actors without noise.
-        scores, _ = champion.test(task, networks, _tested_actors(champion_actor, learners, config), k_test, n_test,
-                                  episode_limit(config, task), testing)
+        scores, test_episodes = champion.test(task, networks, _tested_actors(champion_actor, learners, config), k_test,
+                                              n_test, episode_limit(config, task), testing)
         tested_at = env_steps
+        rollout_steps = rollout_steps + test_episodes.loop_steps
     scores = jnp.where(testing, scores, jnp.nan)  # an untested generation logs NaN test scores
     champion_score, learner_test = _split_test_scores(scores, config)
     if k:
@@ -338,7 +341,8 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False, starts=No
     nan = jnp.float32(jnp.nan)
     metrics = Metrics(
         generation=jnp.where(going, gen, state.generation), env_steps=env_steps, generation_steps=generation_steps,
-        champion_score=champion_score, champion_steps=tested_at, pop_max=jnp.max(fitness) if k else nan,
+        rollout_steps=rollout_steps, champion_score=champion_score, champion_steps=tested_at,
+        pop_max=jnp.max(fitness) if k else nan,
         pop_mean=jnp.mean(fitness) if k else nan,
         fitness=fitness, buffer_size=learn["buffer_size"], updates=learn["updates"],
         learner_value=learners.value if q else zeros_q,

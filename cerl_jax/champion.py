@@ -14,5 +14,5 @@ def select(population, fitness):
 
 
 def test(task, networks, actors, key, episodes: int, max_steps: int | None = None, active=True):
-    """Mean return over `episodes` noise-free episodes of each stacked actor, and the env steps spent."""
+    """Mean return over `episodes` noise-free episodes of each stacked actor, and the episodes' `Rollout`."""
     return rollout.evaluate(task, networks, actors, key, episodes, max_steps, active)

@@ -25,6 +25,11 @@ class Rollout:
     def env_steps(self):
         return jnp.sum(self.lengths)
 
+    @property
+    def loop_steps(self):
+        """Steps of the batch's loop: its longest episode (all envs step until the last episode has ended)."""
+        return jnp.max(self.lengths, initial=0)
+
     def flat_transitions(self):
         """Transitions and validity mask flattened to one leading axis of T * N."""
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), self.transitions)
@@ -114,10 +119,10 @@ def repeat_actors(actors, episodes: int):
 
 
 def evaluate(task, networks: Networks, actors, key, episodes: int, max_steps: int | None = None, active=True):
-    """Mean noise-free return of each of the M stacked actors over `episodes` episodes: shape (M,).
-
-    With `active` False (a traced flag) nothing is stepped and the returns are 0."""
+    """Mean noise-free return of each of the M stacked actors over `episodes` episodes, shape (M,), and the
+    episodes' `Rollout` (without transitions). With `active` False (a traced flag) nothing is stepped and the
+    returns are 0."""
     num_actors = jax.tree.leaves(actors)[0].shape[0]
     result = run_episodes(task, networks, repeat_actors(actors, episodes), key, 0.0, collect=False,
                           max_steps=max_steps, active=active)
-    return result.returns.reshape(num_actors, episodes).mean(axis=1), result.env_steps
+    return result.returns.reshape(num_actors, episodes).mean(axis=1), result

@@ -114,21 +114,25 @@ class MetricsLog:
         if not self.write:
             self.rows += int(self._new_rows(generations).sum())
             return
-        columns = metric_columns(metrics)
+        columns, lead = dict(metric_columns(metrics)), 2 + len(self.swept)  # lead: member, seed, swept settings
         if self.header is None:
-            self.header = ["member", "seed", *self.swept, *(name for name, _ in columns)]
+            self.header = ["member", "seed", *self.swept, *columns]
             if self.file.tell() == 0:
                 self.csv.writerow(self.header)
-            elif _header(self.path) != self.header:
-                raise RuntimeError(f"{self.path} has other columns than this run's metrics")
+            else:  # a run begun by code that logged fewer metrics goes on with its columns
+                saved = _header(self.path)
+                if saved[:lead] != self.header[:lead] or not set(saved[lead:]) <= set(columns):
+                    raise RuntimeError(f"{self.path} has other columns than this run's metrics")
+                self.header = saved
+        written = self.header[lead:]
         last = int(self.logged.max())
         new = self._new_rows(generations)
         for g in range(generations.shape[0]):
             for m in np.flatnonzero(new[g]):
                 member = self.members[m]
                 self.csv.writerow([m, member["seed"], *(swept_cell(member[n]) for n in self.swept),
-                                   *(_cell(values[g, m]) for _, values in columns)])
-                for name, values in columns[1:]:
+                                   *(_cell(columns[name][g, m]) for name in written)])
+                for name, values in list(columns.items())[1:]:
                     if np.isfinite(values[g, m]):  # untested generations' NaN scores are left out
                         self.tensorboard.add_scalar(f"{name}/{self.labels[m]}", float(values[g, m]),
                                                     int(generations[g, m]))

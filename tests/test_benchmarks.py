@@ -8,6 +8,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import envs
 
@@ -158,6 +159,21 @@ def test_lockstep_fits_one_member_and_prices_a_group_by_its_busiest_member(tmp_p
     np.testing.assert_allclose(lockstep.group_ratios([steps, dict(steps)], 2, a, b), [1.0])
     pair = _run_folder(tmp_path / "pair", {1: short, 2: long}, [9.0, 10.0])
     assert sorted(lockstep.member_steps(pair).values(), key=len) == [long, short]
+
+
+def test_full_loop_fit_keeps_the_generations_with_a_long_episode(tmp_path):
+    steps = {1: 100, 2: 300, 3: 200, 4: 600, 5: 400, 6: 500}
+    best = {1: 10.0, 2: 50.0, 3: 900.0, 4: 1000.0, 5: 950.0, 6: 20.0}  # generations 3-5 held a long episode
+    elapsed = np.cumsum([50.0] + [(3.0 if best[g] >= 900 else 0.5) + 0.002 * steps[g] for g in range(2, 7)])
+    run = _run_folder(tmp_path / "one", {7: steps}, elapsed)
+    rows = (tmp_path / "one" / "metrics.csv").read_text().splitlines()
+    (tmp_path / "one" / "metrics.csv").write_text("\n".join(
+        [rows[0] + ",pop_max,learner_test_0"] + [f"{row},{best[g]},nan" for g, row in enumerate(rows[1:], 1)]) + "\n")
+    a, b, count, error = lockstep.fit_full_loops(run, 900.0)
+    np.testing.assert_allclose([a, b], [3.0, 0.002], rtol=1e-6)
+    assert count == 3 and error < 1e-9
+    with pytest.raises(SystemExit, match="need 2"):
+        lockstep.fit_full_loops(run, 2000.0)
 
 
 def test_out_of_step_members_cost_the_slowest_alone_at_best_and_every_generation_end_at_worst():

@@ -241,6 +241,32 @@ def test_inactive_envs_take_no_step():
     assert not some.valid[:, 1].any() and np.array_equal(some.valid[:, 0], every.valid[:, 0])
 
 
+def test_loop_steps_count_the_loop_and_the_generation_logs_its_loops(monkeypatch):
+    from cerl_jax import rollout
+    from cerl_jax.cerl import task_networks
+    nets = task_networks(TASK, CONFIG)
+    actors = jax.vmap(lambda k: nets.init_actor(k, TASK.obs_size))(jax.random.split(jax.random.PRNGKey(1), 6))
+    episodes = rollout.run_episodes(TASK, nets, actors, jax.random.PRNGKey(2), jnp.full(6, 0.5),
+                                    beside=(lambda n: n + 1, jnp.zeros((), jnp.int32)))
+    # `beside` runs once in each loop step, so it counts them
+    assert int(episodes.loop_steps) == int(episodes.beside) == int(np.max(episodes.lengths))
+    assert int(rollout.run_episodes(TASK, nets, actors, jax.random.PRNGKey(2), 0.5, active=False).loop_steps) == 0
+    batches = []  # the generation's rollout batches, run eagerly so that their lengths can be kept
+
+    def recording(*args, **kwargs):
+        batches.append(real(*args, **kwargs))
+        return batches[-1]
+    real = rollout.run_episodes
+    monkeypatch.setattr(rollout, "run_episodes", recording)
+    for concurrent_test in (True, False):
+        config = CONFIG.replace(concurrent_test=concurrent_test)
+        batches.clear()
+        with jax.disable_jit():
+            _, m = cerl.generation(cerl.init(jax.random.PRNGKey(3), config, TASK), config, TASK)
+        assert len(batches) == (1 if concurrent_test else 2)  # with the tests apart, their own loop
+        assert int(m.rollout_steps) == sum(int(np.max(batch.lengths)) for batch in batches) > 0
+
+
 def test_sweep_of_two_seeds_equals_separate_runs():
     members = sweep.grid(CONFIG, seeds=[3, 4], overrides={"ucb_c": [0.0, 5.0]})
     assert [(m["seed"], m["ucb_c"]) for m in members] == [(3, 0.0), (3, 5.0), (4, 0.0), (4, 5.0)]
@@ -271,6 +297,7 @@ def test_sweep_members_hold_once_they_reach_the_budget():
     assert list(np.asarray(metrics.generation[:, 0])) == [1, 2, 3, 4]
     np.testing.assert_array_equal(metrics.env_steps[:, 1], budget)
     assert not np.any(metrics.generation_steps[1:, 1]) and not np.any(metrics.updates[1:, 1])
+    assert not np.any(metrics.rollout_steps[1:, 1]) and np.all(metrics.rollout_steps[:, 0] > 0)  # a held member steps no env
     assert np.all(np.isnan(metrics.champion_score[1:, 1])) and not np.any(metrics.nonfinite)
     # Member 1 is as after its one generation, buffer included; member 0 as in the run without a budget.
     alone = step_fn(CONFIG)(jax.tree.map(lambda x: x[1], states))[0]

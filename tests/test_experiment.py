@@ -530,6 +530,36 @@ def test_metrics_log_leaves_out_a_held_members_repeats_and_nan_scalars(tmp_path)
     assert scalar_events(tmp_path / "tb") == {("champion_score/m0_seed1", g) for g in (1, 2, 3)}
 
 
+def test_metrics_log_goes_on_with_the_columns_of_a_run_begun_with_fewer_metrics(tmp_path):
+    @dataclasses.dataclass
+    class Before:
+        generation: np.ndarray
+        champion_score: np.ndarray
+
+    @dataclasses.dataclass
+    class After:  # a metric added since, and another order
+        generation: np.ndarray
+        rollout_steps: np.ndarray
+        champion_score: np.ndarray
+
+    members = [dict(seed=1)]
+    log = run_folder.MetricsLog(tmp_path, members, 0, [0])
+    log.append(Before(np.array([[1]]), np.array([[0.5]])), [1.0])
+    log.sync()
+    log.close()
+    log = run_folder.MetricsLog(tmp_path, members, 1, [1])  # resumed by the newer code
+    log.append(After(np.array([[2]]), np.array([[30]]), np.array([[1.5]])), [2.0])
+    log.sync()
+    log.close()
+    assert (tmp_path / "metrics.csv").read_text() == "member,seed,generation,champion_score\n0,1,1,0.5\n0,1,2,1.5\n"
+    assert ("rollout_steps/m0_seed1", 2) in scalar_events(tmp_path / "tb")  # TensorBoard has every metric
+    Other = dataclasses.make_dataclass("Other", ["generation", "pop_max"])  # lacks a column of the file
+    log = run_folder.MetricsLog(tmp_path, members, 2, [2])
+    with pytest.raises(RuntimeError, match="other columns"):
+        log.append(Other(np.array([[3]]), np.array([[2.0]])), [3.0])
+    log.close()
+
+
 def test_summary_keeps_each_members_last_tested_score():
     scores = np.array([[1.0, np.nan], [np.nan, np.nan], [3.0, np.nan]])
     assert experiment._last_tested(scores, [None, 7.0]) == [3.0, 7.0]
