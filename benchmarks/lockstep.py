@@ -14,12 +14,15 @@ import pathlib
 import numpy as np
 
 
-def member_steps(run_dir) -> dict[str, dict[int, int]]:
-    """Each member's env steps per generation (`generation_steps`), keyed by 'RUN_DIR:seed'."""
+def member_steps(run_dir, column: str = "generation_steps") -> dict[str, dict[int, int]]:
+    """Each member's env steps per generation (or another integer `column`), keyed by 'RUN_DIR:seed'; empty
+    where the CSV lacks the column (runs from before `rollout_steps` was logged)."""
     steps = collections.defaultdict(dict)
     with open(pathlib.Path(run_dir) / "metrics.csv", newline="") as file:
         for row in csv.DictReader(file):
-            steps[f"{run_dir}:{row['seed']}"][int(row["generation"])] = int(row["generation_steps"])
+            if column not in row:
+                return {}
+            steps[f"{run_dir}:{row['seed']}"][int(row["generation"])] = int(row[column])
     return dict(steps)
 
 
@@ -43,6 +46,19 @@ def fit_cost(run_dir) -> tuple[float, float]:
     design = np.stack([np.ones_like(steps), steps], axis=1)
     (a, b), *_ = np.linalg.lstsq(design, np.array([seconds[g] for g in generations]), rcond=None)
     return float(a), float(b)
+
+
+def fit_loop_cost(run_dir) -> tuple[float, float, float] | None:
+    """(a, b, c): the fit of a generation's seconds as a + b * the busiest member's env steps + c * the longest
+    rollout loop's steps, from the CSV's `rollout_steps`; None where the run did not log them."""
+    loops = list(member_steps(run_dir, "rollout_steps").values())
+    if not loops:
+        return None
+    sequences, seconds = list(member_steps(run_dir).values()), generation_seconds(run_dir)
+    generations = sorted(seconds)
+    design = np.array([[1.0, busiest(sequences, g), busiest(loops, g)] for g in generations])
+    (a, b, c), *_ = np.linalg.lstsq(design, np.array([seconds[g] for g in generations]), rcond=None)
+    return float(a), float(b), float(c)
 
 
 def fit_full_loops(run_dir, min_return: float) -> tuple[float, float, int, float]:
@@ -101,6 +117,10 @@ def main():
     args = p.parse_args()
     a, b = fit_cost(args.model)
     print(f"cost model from {args.model}: {a:.3f} s + {b * 1e3:.3f} ms per env step of the busiest member")
+    with_loops = fit_loop_cost(args.model)
+    if with_loops is not None:
+        print("with its rollout loops: {:.3f} s + {:.3f} ms per env step + {:.3f} ms per loop step".format(
+            with_loops[0], with_loops[1] * 1e3, with_loops[2] * 1e3))
     if args.full_loop_return is not None:
         full_a, full_b, count, error = fit_full_loops(args.model, args.full_loop_return)
         print(f"its {count} generations with a return of {args.full_loop_return:g} or more: {full_a:.3f} s + "

@@ -147,6 +147,14 @@ def _run_folder(path, steps_by_seed, elapsed):
     return str(path)
 
 
+def _add_column(run_dir, name, by_generation):
+    """Appends a column to the one-member metrics.csv of `_run_folder`."""
+    path = pathlib.Path(run_dir) / "metrics.csv"
+    header, *rows = path.read_text().splitlines()
+    path.write_text("\n".join([f"{header},{name}"] + [f"{row},{by_generation[g]}" for g, row in enumerate(rows, 1)])
+                    + "\n")
+
+
 def test_lockstep_fits_one_member_and_prices_a_group_by_its_busiest_member(tmp_path):
     steps = {1: 100, 2: 300, 3: 200, 4: 600, 5: 400}
     elapsed = np.cumsum([50.0] + [0.5 + 0.002 * steps[g] for g in range(2, 6)])  # the first holds the compile
@@ -159,6 +167,16 @@ def test_lockstep_fits_one_member_and_prices_a_group_by_its_busiest_member(tmp_p
     np.testing.assert_allclose(lockstep.group_ratios([steps, dict(steps)], 2, a, b), [1.0])
     pair = _run_folder(tmp_path / "pair", {1: short, 2: long}, [9.0, 10.0])
     assert sorted(lockstep.member_steps(pair).values(), key=len) == [long, short]
+    assert lockstep.fit_loop_cost(pair) is None  # logged no rollout_steps
+
+
+def test_loop_cost_splits_a_generation_between_env_steps_and_loop_steps(tmp_path):
+    steps = {1: 100, 2: 300, 3: 200, 4: 600, 5: 400, 6: 500}
+    loops = {1: 10, 2: 40, 3: 90, 4: 60, 5: 100, 6: 30}
+    elapsed = np.cumsum([50.0] + [0.1 + 0.002 * steps[g] + 0.01 * loops[g] for g in range(2, 7)])
+    run = _run_folder(tmp_path / "one", {7: steps}, elapsed)
+    _add_column(run, "rollout_steps", loops)
+    np.testing.assert_allclose(lockstep.fit_loop_cost(run), [0.1, 0.002, 0.01], rtol=1e-6)
 
 
 def test_full_loop_fit_keeps_the_generations_with_a_long_episode(tmp_path):
@@ -166,9 +184,8 @@ def test_full_loop_fit_keeps_the_generations_with_a_long_episode(tmp_path):
     best = {1: 10.0, 2: 50.0, 3: 900.0, 4: 1000.0, 5: 950.0, 6: 20.0}  # generations 3-5 held a long episode
     elapsed = np.cumsum([50.0] + [(3.0 if best[g] >= 900 else 0.5) + 0.002 * steps[g] for g in range(2, 7)])
     run = _run_folder(tmp_path / "one", {7: steps}, elapsed)
-    rows = (tmp_path / "one" / "metrics.csv").read_text().splitlines()
-    (tmp_path / "one" / "metrics.csv").write_text("\n".join(
-        [rows[0] + ",pop_max,learner_test_0"] + [f"{row},{best[g]},nan" for g, row in enumerate(rows[1:], 1)]) + "\n")
+    _add_column(run, "pop_max", best)
+    _add_column(run, "learner_test_0", {g: "nan" for g in best})
     a, b, count, error = lockstep.fit_full_loops(run, 900.0)
     np.testing.assert_allclose([a, b], [3.0, 0.002], rtol=1e-6)
     assert count == 3 and error < 1e-9
