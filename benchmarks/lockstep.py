@@ -19,9 +19,10 @@ def member_steps(run_dir, column: str = "generation_steps") -> dict[str, dict[in
     where the CSV lacks the column (runs from before `rollout_steps` was logged)."""
     steps = collections.defaultdict(dict)
     with open(pathlib.Path(run_dir) / "metrics.csv", newline="") as file:
-        for row in csv.DictReader(file):
-            if column not in row:
-                return {}
+        rows = csv.DictReader(file)
+        if column not in (rows.fieldnames or ()):
+            return {}
+        for row in rows:
             steps[f"{run_dir}:{row['seed']}"][int(row["generation"])] = int(row[column])
     return dict(steps)
 
@@ -38,14 +39,20 @@ def busiest(sequences, generation: int) -> int:
     return max(steps.get(generation, 0) for steps in sequences)
 
 
+def _least_squares(seconds, generations, *sequence_groups) -> tuple[list, float]:
+    """Coefficients of the fit of `seconds` over `generations` as a constant plus one term per group of member
+    sequences (priced by its busiest member), and the fit's RMS error in seconds."""
+    design = np.array([[1.0, *(busiest(group, g) for group in sequence_groups)] for g in generations])
+    measured = np.array([seconds[g] for g in generations])
+    coefficients, *_ = np.linalg.lstsq(design, measured, rcond=None)
+    return [float(x) for x in coefficients], float(np.sqrt(np.mean((design @ coefficients - measured) ** 2)))
+
+
 def fit_cost(run_dir) -> tuple[float, float]:
     """(a, b): least-squares fit of a generation's seconds as a + b * the busiest member's env steps."""
-    sequences, seconds = list(member_steps(run_dir).values()), generation_seconds(run_dir)
-    generations = sorted(seconds)
-    steps = np.array([busiest(sequences, g) for g in generations], float)
-    design = np.stack([np.ones_like(steps), steps], axis=1)
-    (a, b), *_ = np.linalg.lstsq(design, np.array([seconds[g] for g in generations]), rcond=None)
-    return float(a), float(b)
+    seconds = generation_seconds(run_dir)
+    (a, b), _ = _least_squares(seconds, sorted(seconds), list(member_steps(run_dir).values()))
+    return a, b
 
 
 def fit_loop_cost(run_dir) -> tuple[float, float, float] | None:
@@ -54,11 +61,9 @@ def fit_loop_cost(run_dir) -> tuple[float, float, float] | None:
     loops = list(member_steps(run_dir, "rollout_steps").values())
     if not loops:
         return None
-    sequences, seconds = list(member_steps(run_dir).values()), generation_seconds(run_dir)
-    generations = sorted(seconds)
-    design = np.array([[1.0, busiest(sequences, g), busiest(loops, g)] for g in generations])
-    (a, b, c), *_ = np.linalg.lstsq(design, np.array([seconds[g] for g in generations]), rcond=None)
-    return float(a), float(b), float(c)
+    seconds = generation_seconds(run_dir)
+    (a, b, c), _ = _least_squares(seconds, sorted(seconds), list(member_steps(run_dir).values()), loops)
+    return a, b, c
 
 
 def fit_full_loops(run_dir, min_return: float) -> tuple[float, float, int, float]:
@@ -70,14 +75,12 @@ def fit_full_loops(run_dir, min_return: float) -> tuple[float, float, int, float
         for row in csv.DictReader(file):
             g = int(row["generation"])
             best[g] = max(best[g], np.nanmax([float(v) for k, v in row.items() if k.startswith(names)]))
-    sequences, seconds = list(member_steps(run_dir).values()), generation_seconds(run_dir)
+    seconds = generation_seconds(run_dir)
     full = [g for g in sorted(seconds) if best[g] >= min_return]
     if len(full) < 2:
         raise SystemExit(f"{run_dir}: {len(full)} generations with a return of {min_return:g} or more; need 2")
-    design = np.stack([np.ones(len(full)), [busiest(sequences, g) for g in full]], axis=1)
-    measured = np.array([seconds[g] for g in full])
-    (a, b), *_ = np.linalg.lstsq(design, measured, rcond=None)
-    return float(a), float(b), len(full), float(np.sqrt(np.mean((design @ (a, b) - measured) ** 2)))
+    (a, b), error = _least_squares(seconds, full, list(member_steps(run_dir).values()))
+    return a, b, len(full), error
 
 
 def priced_seconds(sequences, generations, a: float, b: float) -> float:

@@ -124,7 +124,7 @@ class MetricsLog:
                 if saved[:lead] != self.header[:lead] or not set(saved[lead:]) <= set(columns):
                     raise RuntimeError(f"{self.path} has other columns than this run's metrics")
                 self.header = saved
-        written = self.header[lead:]
+        written, scalars = self.header[lead:], list(columns.items())[1:]  # scalars: all but the generation
         last = int(self.logged.max())
         new = self._new_rows(generations)
         for g in range(generations.shape[0]):
@@ -132,7 +132,7 @@ class MetricsLog:
                 member = self.members[m]
                 self.csv.writerow([m, member["seed"], *(swept_cell(member[n]) for n in self.swept),
                                    *(_cell(columns[name][g, m]) for name in written)])
-                for name, values in list(columns.items())[1:]:
+                for name, values in scalars:
                     if np.isfinite(values[g, m]):  # untested generations' NaN scores are left out
                         self.tensorboard.add_scalar(f"{name}/{self.labels[m]}", float(values[g, m]),
                                                     int(generations[g, m]))

@@ -297,7 +297,8 @@ def test_sweep_members_hold_once_they_reach_the_budget():
     assert list(np.asarray(metrics.generation[:, 0])) == [1, 2, 3, 4]
     np.testing.assert_array_equal(metrics.env_steps[:, 1], budget)
     assert not np.any(metrics.generation_steps[1:, 1]) and not np.any(metrics.updates[1:, 1])
-    assert not np.any(metrics.rollout_steps[1:, 1]) and np.all(metrics.rollout_steps[:, 0] > 0)  # a held member steps no env
+    # A held member steps no env, so its rollout loop runs no step.
+    assert not np.any(metrics.rollout_steps[1:, 1]) and np.all(metrics.rollout_steps[:, 0] > 0)
     assert np.all(np.isnan(metrics.champion_score[1:, 1])) and not np.any(metrics.nonfinite)
     # Member 1 is as after its one generation, buffer included; member 0 as in the run without a budget.
     alone = step_fn(CONFIG)(jax.tree.map(lambda x: x[1], states))[0]
