@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import datetime
 import functools
@@ -10,6 +11,8 @@ import importlib.metadata
 import json
 import os
 import pathlib
+import signal
+import threading
 import time
 
 import jax
@@ -329,6 +332,32 @@ def _print_summary(summary: dict, swept: list):
         print(f"the run so far, earlier jobs included: {summary['run_wall_clock_s']:.1f}s wall-clock")
 
 
+@contextlib.contextmanager
+def stop_on_signals(names=("SIGINT", "SIGTERM")):
+    """Yields a dict whose "reason" becomes the name of the first of these signals received; a second acts as usual.
+    Only in the main thread of a single-process run: with several processes each would stop at its own time."""
+    received = dict(reason=None)
+    if threading.current_thread() is not threading.main_thread() or jax.process_count() > 1:
+        yield received
+        return
+    previous = {}
+
+    def handle(signum, frame):
+        received["reason"] = signal.Signals(signum).name
+        for name, handler in previous.items():  # a second signal stops at once, as without this handler
+            signal.signal(getattr(signal, name), handler)
+        print(f"\n{received['reason']}: stopping with a checkpoint once the generation running ends; send it again "
+              "to stop at once without one", flush=True)
+
+    for name in names:
+        previous[name] = signal.signal(getattr(signal, name), handle)
+    try:
+        yield received
+    finally:
+        for name, handler in previous.items():
+            signal.signal(getattr(signal, name), handler)
+
+
 def execute(plan: Plan) -> dict:
     """Runs (or resumes) the plan to its budget, writing the run folder; returns the summary."""
     start = time.perf_counter()
@@ -355,7 +384,10 @@ def execute(plan: Plan) -> dict:
     program, bar, compile_s, checkpoint_s = None, None, 0.0, 0.0
     loop_start, steps_start = time.perf_counter(), int(steps.sum())
     last_call = start
-    try:
+    with contextlib.ExitStack() as cleanup:
+        stop = cleanup.enter_context(stop_on_signals())
+        cleanup.callback(manager.close)
+        cleanup.callback(log.close)
         while steps.min() < plan.total_steps:
             if program is None:
                 program, compile_s = compile_generations(config, task, plan.generations_per_call, plan.total_steps,
@@ -388,6 +420,8 @@ def execute(plan: Plan) -> dict:
                 saved_generation = generation
                 checkpoint_s += time.perf_counter() - saving
             if plan.stop_after_s is not None and time.perf_counter() - start >= plan.stop_after_s:
+                stop["reason"] = stop["reason"] or "--stop_after"
+            if stop["reason"]:
                 break
         loop_s = time.perf_counter() - loop_start
         if bar is not None:
@@ -398,21 +432,18 @@ def execute(plan: Plan) -> dict:
             save_checkpoint(manager, generation, states, progress)
         manager.wait_until_finished()
         checkpoint_s += time.perf_counter() - saving
-    finally:
-        log.close()
-        manager.close()
     write_champion(plan.run_dir / "best_champion.msgpack", states, members)
     taken = int(np.asarray(distribute.gather(states.env_steps)).sum()) - steps_start
     summary = _summary(plan, states, progress, dict(
         wall_clock_s=time.perf_counter() - start, compile_s=compile_s, checkpoint_s=checkpoint_s,
         run_wall_clock_s=before + time.perf_counter() - start,  # earlier jobs included
-        env_steps_per_s=taken / loop_s if taken and loop_s > 0 else 0.0))
+        env_steps_per_s=taken / loop_s if taken and loop_s > 0 else 0.0, stopped_by=stop["reason"]))
     if not primary:
         return summary
     write_json(plan.run_dir / "summary.json", summary)
     _print_summary(summary, log.swept)
     if not summary["finished"]:
-        print(f"stopped after {summary['wall_clock_s'] / 60:.1f} min (--stop_after) at generation {generation}, "
+        print(f"stopped after {summary['wall_clock_s'] / 60:.1f} min ({stop['reason']}) at generation {generation}, "
               f"before the budget of {plan.total_steps} env steps; continue with --resume {plan.run_dir}")
     return summary
 

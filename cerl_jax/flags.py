@@ -160,7 +160,7 @@ def parser_for(task_name: str, total_steps: int, description: str | None = None,
                           "reductions, whose float sums may come out in another order each run")
     run.add_argument("--stop_after", type=float, metavar="MINUTES",
                      help="checkpoint and stop once this much wall-clock has passed (for jobs with a time "
-                          "limit); --resume continues (default: run to the budget)")
+                          "limit), as Ctrl-C and SIGTERM do; --resume continues (default: run to the budget)")
     presets = (SMALL, *presets)
     for preset in presets:
         run.add_argument(f"--{preset.name}", action="store_true", help=preset.help)

@@ -245,6 +245,7 @@ def test_stop_after_checkpoints_early_and_a_spread_run_resumes_to_the_same_resul
     # are spread over the 4 devices, so the resume restores each member's state onto its own device.
     summary = run_main(TINY + ["--run_dir", str(run_dir), "--stop_after", "1e-6", "--devices", "all"])
     assert not summary["finished"] and full_summary["finished"]
+    assert summary["stopped_by"] == "--stop_after" and full_summary["stopped_by"] is None
     assert all(m["generations"] == 1 for m in summary["members"])
     assert "--resume" in capsys.readouterr().out
     assert run_folder.latest_checkpoint(run_dir) == 1

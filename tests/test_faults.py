@@ -1,4 +1,5 @@
-"""Faults of a run (point task, CPU): SIGKILL and resume, unfinished or corrupt checkpoints, bad resume folders."""
+"""Faults of a run (point task, CPU): SIGKILL or SIGTERM and resume, unfinished or corrupt checkpoints, bad resume
+folders."""
 import concurrent.futures
 import csv
 import json
@@ -114,6 +115,57 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(runs):
     summary = run_main(["--resume", str(runs.killed)])
     assert summary["members"] == runs.summary["members"]
     assert_same_run(runs.killed, runs.reference)
+
+
+def test_sigterm_stops_after_the_generation_with_a_checkpoint_and_resume_matches(runs, tmp_path):
+    """SIGTERM (a scheduler's) ends the run at the end of its generation: rows, checkpoint and summary kept."""
+    run_dir, log_path = tmp_path / "stopped", tmp_path / "stopped.log"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    command = [sys.executable, "experiments/humanoid.py", *FLAGS, "--checkpoint_every", "1000",
+               "--compilation_cache", "off", "--run_dir", str(run_dir)]  # no cache: the signal lands while compiling
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while not (run_dir / "metrics.csv").exists() and process.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(1.0)  # the handler is in place just after the metrics file opens
+        process.send_signal(signal.SIGTERM)
+        returncode = process.wait(timeout=120)
+    finally:
+        process.kill()
+    output = log_path.read_text()
+    assert returncode == 0, output[-3000:]
+    assert "SIGTERM" in output and f"--resume {run_dir}" in output
+    summary = json.loads((run_dir / "summary.json").read_text())
+    generation = summary["members"][0]["generations"]
+    assert not summary["finished"] and summary["stopped_by"] == "SIGTERM"
+    assert 1 <= generation < runs.summary["members"][0]["generations"]
+    assert finished_steps(run_dir) == [generation]  # the stop's own checkpoint: none was due before it
+    rows = (run_dir / "metrics.csv").read_text().splitlines(keepends=True)
+    assert rows == (runs.reference / "metrics.csv").read_text().splitlines(keepends=True)[:generation + 1]
+    summary = run_main(["--resume", str(run_dir)])
+    assert summary["members"] == runs.summary["members"]
+    assert (run_dir / "metrics.csv").read_text() == (runs.reference / "metrics.csv").read_text()
+
+
+def test_stop_on_signals_takes_the_first_signal_and_lets_a_second_through():
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal, not as in a worker
+    sigterm = signal.getsignal(signal.SIGTERM)
+    try:
+        with experiment.stop_on_signals() as stop:
+            assert stop["reason"] is None
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.1)
+            assert stop["reason"] == "SIGINT"
+            with pytest.raises(KeyboardInterrupt):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(5)
+            assert stop["reason"] == "SIGINT"
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        assert signal.getsignal(signal.SIGTERM) is sigterm
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_an_unfinished_checkpoint_write_is_ignored_and_removed(runs, tmp_path, capsys):
