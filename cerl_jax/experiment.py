@@ -437,7 +437,8 @@ def execute(plan: Plan) -> dict:
     summary = _summary(plan, states, progress, dict(
         wall_clock_s=time.perf_counter() - start, compile_s=compile_s, checkpoint_s=checkpoint_s,
         run_wall_clock_s=before + time.perf_counter() - start,  # earlier jobs included
-        env_steps_per_s=taken / loop_s if taken and loop_s > 0 else 0.0, stopped_by=stop["reason"]))
+        env_steps_per_s=taken / loop_s if taken and loop_s > 0 else 0.0))
+    summary["stopped_by"] = None if summary["finished"] else stop["reason"]  # a signal in the last generation: None
     if not primary:
         return summary
     write_json(plan.run_dir / "summary.json", summary)
