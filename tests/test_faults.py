@@ -38,6 +38,14 @@ def unfinished_folders(run_dir: pathlib.Path) -> list:
     return [p.name for p in (run_dir / "checkpoints").iterdir() if TMP_SUFFIX in p.name]
 
 
+def start_run(run_dir: pathlib.Path, log_path: pathlib.Path, *extra) -> subprocess.Popen:
+    """The FLAGS run (plus `extra` flags) as a child process on the CPU, its output in `log_path`."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    with open(log_path, "w") as log:
+        return subprocess.Popen([sys.executable, "experiments/humanoid.py", *FLAGS, *extra, "--run_dir", str(run_dir)],
+                                cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+
 def kill_after_checkpoints(process, run_dir: pathlib.Path, count=2, timeout_s=120.0):
     """SIGKILLs `process` once `run_dir` holds `count` finished checkpoints; the steps seen then, else None."""
     deadline = time.monotonic() + timeout_s
@@ -71,10 +79,7 @@ def runs(tmp_path_factory):
     """An uninterrupted run (in process) and, side by side, the same run SIGKILLed after two checkpoints."""
     root = tmp_path_factory.mktemp("faults")
     killed, reference = root / "killed", root / "reference"
-    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-    with open(root / "killed.log", "w") as log:
-        process = subprocess.Popen([sys.executable, "experiments/humanoid.py", *FLAGS, "--run_dir", str(killed)],
-                                   cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    process = start_run(killed, root / "killed.log")
     try:
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
             killed_at = pool.submit(kill_after_checkpoints, process, killed)
@@ -120,11 +125,8 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(runs):
 def test_sigterm_stops_after_the_generation_with_a_checkpoint_and_resume_matches(runs, tmp_path):
     """SIGTERM (a scheduler's) ends the run at the end of its generation: rows, checkpoint and summary kept."""
     run_dir, log_path = tmp_path / "stopped", tmp_path / "stopped.log"
-    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-    command = [sys.executable, "experiments/humanoid.py", *FLAGS, "--checkpoint_every", "1000",
-               "--compilation_cache", "off", "--run_dir", str(run_dir)]  # no cache: the signal lands while compiling
-    with open(log_path, "w") as log:
-        process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    # No compilation cache: the signal lands while the child compiles.
+    process = start_run(run_dir, log_path, "--checkpoint_every", "1000", "--compilation_cache", "off")
     try:
         deadline = time.monotonic() + 120
         while not (run_dir / "metrics.csv").exists() and process.poll() is None and time.monotonic() < deadline:
