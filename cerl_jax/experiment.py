@@ -444,8 +444,8 @@ def execute(plan: Plan) -> dict:
     write_json(plan.run_dir / "summary.json", summary)
     _print_summary(summary, log.swept)
     if not summary["finished"]:
-        print(f"stopped after {summary['wall_clock_s'] / 60:.1f} min ({stop['reason']}) at generation {generation}, "
-              f"before the budget of {plan.total_steps} env steps; continue with --resume {plan.run_dir}")
+        print(f"stopped after {summary['wall_clock_s'] / 60:.1f} min ({summary['stopped_by']}) at generation "
+              f"{generation}, before the budget of {plan.total_steps} env steps; continue with --resume {plan.run_dir}")
     return summary
 
 
