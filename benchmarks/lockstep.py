@@ -102,6 +102,23 @@ def out_of_step_seconds(sequences, a: float, b: float) -> tuple[float, float]:
     return best, worst
 
 
+def shared_update_cycles(sequences, max_debt: float) -> tuple[float, float]:
+    """(total, largest debt left): the update loop's length over a program whose running members share each
+    generation's update count (the mean of what they owe), each member's count kept within `max_debt` of what it
+    owes and the rest carried as its debt; the vmapped loop runs its busiest member's count. `max_debt` 0 is
+    lockstep: Algorithm 2's one update per env step of the generation."""
+    debt = np.zeros(len(sequences))
+    total = 0.0
+    for g in range(1, max(max(steps) for steps in sequences) + 1):
+        running = np.array([g in steps for steps in sequences])
+        owed = np.array([steps.get(g, 0) for steps in sequences]) + debt
+        shared = np.mean(owed[running])
+        cycles = np.where(running, np.maximum(np.clip(shared, owed - max_debt, owed + max_debt), 0.0), 0.0)
+        total += cycles.max()
+        debt = np.where(running, owed - cycles, debt)
+    return float(total), float(np.abs(debt).max())
+
+
 def group_ratios(sequences, size: int, a: float, b: float, price=lockstep_seconds) -> list:
     """Each group of `size` members: its `price` (default: lockstep seconds) over the mean seconds of one member
     alone."""
@@ -117,6 +134,9 @@ def main():
     p.add_argument("--full_loop_return", type=float, metavar="R",
                    help="also fit the model's generations in which some episode returned R or more "
                         "(their rollout loops ran to the episode limit)")
+    p.add_argument("--shared_updates", metavar="D1,D2,...",
+                   help="also price the updates of all the given runs' members as one program whose members share "
+                        "each generation's update count, each owing at most D updates (or running D ahead)")
     args = p.parse_args()
     a, b = fit_cost(args.model)
     print(f"cost model from {args.model}: {a:.3f} s + {b * 1e3:.3f} ms per env step of the busiest member")
@@ -138,6 +158,13 @@ def main():
             r = group_ratios(sequences, size, a, b)
             best, worst = np.mean(group_ratios(sequences, size, a, b, out_of_step_seconds), axis=0)
             print(f"| {size} | {len(r)} | {np.mean(r):.2f} ({min(r):.2f}-{max(r):.2f}) | {best:.2f} - {worst:.2f} |")
+    if args.shared_updates:
+        member = np.mean([sum(s.values()) for s in sequences])
+        print(f"| {len(sequences)} members' updates, debt at most | update cycles, times one member's | largest debt left |")
+        print("| --- | --- | --- |")
+        for debt in [0.0] + [float(d) for d in args.shared_updates.split(",")]:
+            total, left = shared_update_cycles(sequences, debt)
+            print(f"| {debt:,.0f}{' (lockstep)' if debt == 0 else ''} | {total / member:.2f} | {left:,.0f} |")
     for run, members in runs.items():
         if len(members) < 2 or not (pathlib.Path(run) / "timing.csv").exists():
             continue

@@ -202,3 +202,14 @@ def test_out_of_step_members_cost_the_slowest_alone_at_best_and_every_generation
     np.testing.assert_allclose(ratios, [[4.0 / 3.5, 5.0 / 3.5]])
     same = {1: 30, 2: 40}
     assert lockstep.out_of_step_seconds([same, dict(same)], 1.0, 0.1)[0] == lockstep.lockstep_seconds([same], 1.0, 0.1)
+
+
+def test_shared_update_counts_keep_each_members_debt_within_its_bound():
+    first, second = {1: 100, 2: 300}, {1: 300, 2: 100}  # each owes 400 updates; in lockstep the loop runs 600
+    assert lockstep.shared_update_cycles([first, second], 0.0) == (600.0, 0.0)
+    assert lockstep.shared_update_cycles([first, second], 100.0) == (400.0, 0.0)  # 200 a generation each
+    # within 50: 150 and 250, then 200 and 200 (what each owes, 250 and 150, moved towards the mean by 50)
+    assert lockstep.shared_update_cycles([first, second], 50.0) == (450.0, 50.0)
+    # a member that has ended holds its debt and no longer counts towards the shared count
+    total, left = lockstep.shared_update_cycles([{1: 100}, {1: 300, 2: 300}], 100.0)
+    assert (total, left) == (200.0 + 400.0, 100.0)
