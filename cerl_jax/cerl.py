@@ -10,7 +10,7 @@ from flax import struct
 
 from cerl_jax import allocation, champion, migration, population, portfolio, replay, rollout
 from cerl_jax.config import CERLConfig
-from cerl_jax.networks import Networks, make_networks
+from cerl_jax.networks import Networks, make_networks, sigmoid_space_bounds
 
 
 @struct.dataclass
@@ -182,6 +182,17 @@ def _tested_actors(champion_actor, learners, config: CERLConfig):
     return _concat(champ, learners.actor if config.num_learners else None)
 
 
+def _rollout_action_bounds(config: CERLConfig, networks: Networks, num_envs: int):
+    """Per-env clip bounds of the rollout batch's actions: the learner rollouts' (slots k to k + b) as
+    config.noisy_action_clip says, the others' the task's; None where all are the task's."""
+    if config.noisy_action_clip == "bounds" or not config.rollout_size:
+        return None
+    k, b = config.pop_size, config.rollout_size
+    learner_slot = (jnp.arange(num_envs) >= k) & (jnp.arange(num_envs) < k + b)
+    low, high = sigmoid_space_bounds(networks.low, networks.high)
+    return (jnp.where(learner_slot[:, None], low, networks.low), jnp.where(learner_slot[:, None], high, networks.high))
+
+
 def _split_test_scores(scores, config: CERLConfig):
     """(champion score, learner scores): without a population the champion is the best learner."""
     if config.pop_size:
@@ -286,7 +297,8 @@ def generation(state: CERLState, config: CERLConfig, task, hold=False, starts=No
         active = jnp.concatenate([active, jnp.full(n_tested * n_test, testing)])
     episodes = rollout.run_episodes(task, networks, actors, k_roll, noise, collect=(k + b) if q else False,
                                     max_steps=episode_limit(config, task), active=active, starts=starts,
-                                    beside=beside)
+                                    beside=beside, action_bounds=_rollout_action_bounds(config, networks,
+                                                                                          noise.shape[0]))
     if beside is not None:
         trained = (*portfolio.finish_interleaved_train(episodes.beside, buffer, k_train, cycles, networks, config),
                    cycles)

@@ -7,6 +7,7 @@ from typing import Tuple
 
 MUTATION_RULES = ("relative", "literal")
 ACTION_SQUASHES = ("tanh", "sigmoid")
+NOISY_ACTION_CLIPS = ("bounds", "sigmoid_space")
 VALUE_NORMALISATIONS = ("minmax", "sum")
 UPDATE_ORDERS = ("after_rollouts", "during_rollouts")
 
@@ -50,6 +51,10 @@ class CERLConfig:
     bootstrap_truncation: bool = True
     # "tanh": actor output tanh scaled to the action bounds; "sigmoid": sigmoid mapped to the bounds (original).
     action_squash: str = "tanh"
+    # Where the learner rollouts' noisy actions are clipped: "bounds", the task's action bounds; "sigmoid_space",
+    # the original code's defect (needs action_squash="sigmoid"): to the bounds in the sigmoid's [0, 1] space,
+    # before the map to the bounds, so on bounds of +-0.4 (Humanoid) no positive action (networks.py).
+    noisy_action_clip: str = "bounds"
     updates_per_step: float = 1.0  # learner updates per env step of the generation
     learning_starts_batches: int = 10  # no updates until the buffer holds more than this many batches
     # "after_rollouts": Algorithm 2, the learners train after the generation's rollouts, for its env steps, on a
@@ -162,6 +167,11 @@ class CERLConfig:
                 _fail(name, getattr(self, name), "must be True or False")
         if self.action_squash not in ACTION_SQUASHES:
             _fail("action_squash", self.action_squash, f"must be one of {ACTION_SQUASHES}")
+        if self.noisy_action_clip not in NOISY_ACTION_CLIPS:
+            _fail("noisy_action_clip", self.noisy_action_clip, f"must be one of {NOISY_ACTION_CLIPS}")
+        if self.noisy_action_clip == "sigmoid_space" and self.action_squash != "sigmoid":
+            _fail("noisy_action_clip", self.noisy_action_clip,
+                  f'needs action_squash="sigmoid", the original\'s actor (it is "{self.action_squash}")')
         if self.value_normalisation not in VALUE_NORMALISATIONS:
             _fail("value_normalisation", self.value_normalisation, f"must be one of {VALUE_NORMALISATIONS}")
         if self.update_order not in UPDATE_ORDERS:

@@ -29,6 +29,13 @@ def squash_to_bounds(raw, low, high, squash: str = "tanh"):
     return low + (unit + 1.0) * 0.5 * (high - low)
 
 
+def sigmoid_space_bounds(low, high):
+    """The original code's clip of noisy actions, to [low, high] in the sigmoid's [0, 1] space before the map
+    u -> low + u * (high - low), in action terms: [low + low * (high - low), low + high * (high - low)]."""
+    low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
+    return low + low * (high - low), low + high * (high - low)
+
+
 @dataclasses.dataclass(frozen=True)
 class Networks:
     """The actor and critic modules of one task, with the action bounds the actor maps into."""

@@ -43,7 +43,8 @@ def episode_starts(task, key, num_envs: int):
 
 
 def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool | int = True,
-                 max_steps: int | None = None, active=True, starts=None, beside=None) -> Rollout:
+                 max_steps: int | None = None, active=True, starts=None, beside=None,
+                 action_bounds=None) -> Rollout:
     """One episode for each of the N stacked `actors`, with Gaussian action noise of std `noise_std` (N,).
 
     Noise is relative to the action range: std 1 is half the range, as in TD3. Episodes end on termination,
@@ -52,7 +53,8 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
     of the first `collect`. Envs whose `active` flag (scalar or (N,)) is False take no step (return and length 0).
     `starts` (from `episode_starts` with the same key) skips the reset, so that it can be compiled apart.
     `beside` (fn, carry): work independent of the episodes, `carry = fn(carry)` once in each loop step; its
-    final carry is `Rollout.beside`.
+    final carry is `Rollout.beside`. `action_bounds` (low, high), each (N, action size): where each env's noisy
+    actions are clipped and recorded (default: the networks' bounds); the task clips what it steps to its own.
     """
     num_envs = jax.tree.leaves(actors)[0].shape[0]
     num_record = num_envs if collect is True else int(collect)
@@ -65,6 +67,7 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
     env_state = episode_starts(task, key, num_envs) if starts is None else starts
     noise_std = jnp.broadcast_to(jnp.asarray(noise_std, jnp.float32), (num_envs,))
     policy = jax.vmap(networks.act)
+    low, high = (networks.low, networks.high) if action_bounds is None else action_bounds
 
     if collect:
         action_shape = (max_steps, num_record, task.action_size)
@@ -89,7 +92,7 @@ def run_episodes(task, networks: Networks, actors, key, noise_std, collect: bool
         obs = env_state.obs
         noise = jax.random.normal(jax.random.fold_in(noise_key, t), (num_envs, task.action_size))
         action = policy(actors, obs) + noise_std[:, None] * noise * networks.half_range
-        action = jnp.clip(action, networks.low, networks.high)
+        action = jnp.clip(action, low, high)
         next_state = jax.vmap(task.step)(env_state, action)
         terminated = jnp.logical_and(next_state.done > 0.5, running)
         truncated = jnp.logical_and(jnp.logical_not(terminated), jnp.logical_and(running, t + 1 >= max_steps))

@@ -363,6 +363,48 @@ def test_td3_baseline_can_step_several_episodes_per_generation():
         baselines.configure("erl", CONFIG, td3_episodes=2)
 
 
+def test_sigmoid_space_clip_keeps_the_learner_rollouts_in_the_originals_range():
+    """noisy_action_clip="sigmoid_space" (the original's defect): the learner rollouts' actions are clipped to
+    [low + low * (high - low), low + high * (high - low)], on point's first action (bounds +-0.5) [-1, 0]: never
+    positive. Only the learner slots of the batch are clipped so; the task still clips what it steps."""
+    from cerl_jax import networks, rollout
+    np.testing.assert_allclose(networks.sigmoid_space_bounds(-0.4, 0.4), (-0.72, -0.08), rtol=1e-6)  # Humanoid
+    low, high = networks.sigmoid_space_bounds(TASK.action_low, TASK.action_high)
+    np.testing.assert_allclose(np.stack([low, high]), [[-1.0, -3.0], [0.0, 1.0]])
+    td3 = baselines.configure("td3", CONFIG, 0.99, td3_episodes=3).replace(action_squash="sigmoid",
+                                                                          exploration_noise=0.5)
+    stored = {}
+    for clip in ("bounds", "sigmoid_space"):
+        config = td3.replace(noisy_action_clip=clip)
+        state = cerl.init(jax.random.PRNGKey(4), config, TASK)
+        for _ in range(3):
+            state, _ = step_fn(config)(state)
+        stored[clip] = np.asarray(state.buffer.data.action[:int(state.buffer.size)])
+    assert stored["bounds"][:, 0].max() > 0.1 and stored["bounds"].min() >= -1.0  # the task's bounds
+    first, second = stored["sigmoid_space"].T
+    assert first.max() <= 0.0 and first.min() >= -1.0 and second.min() < -1.0  # recorded before the task's clip
+    # In a CERL batch only the learner slots (k to k + b) take those bounds; the population and the tests keep
+    # the task's.
+    config = CONFIG.replace(action_squash="sigmoid", noisy_action_clip="sigmoid_space")
+    nets = cerl.task_networks(TASK, config)
+    k, b = config.pop_size, config.rollout_size
+    per_env_low, per_env_high = cerl._rollout_action_bounds(config, nets, k + b + 9)
+    np.testing.assert_array_equal(per_env_high[:, 0], [0.5] * k + [0.0] * b + [0.5] * 9)
+    np.testing.assert_array_equal(per_env_low[:, 1], [-1.0] * k + [-3.0] * b + [-1.0] * 9)
+    assert cerl._rollout_action_bounds(CONFIG, nets, k + b) is None
+    actors = jax.vmap(lambda key: nets.init_actor(key, TASK.obs_size))(jax.random.split(jax.random.PRNGKey(5), 2))
+    bounds = (jnp.stack([nets.low, low]), jnp.stack([nets.high, high]))  # env 1 alone clipped the original's way
+    clipped = rollout.run_episodes(TASK, nets, actors, jax.random.PRNGKey(6), 0.5, action_bounds=bounds)
+    plain = rollout.run_episodes(TASK, nets, actors, jax.random.PRNGKey(6), 0.5)
+    valid = np.asarray(plain.valid[:, 0])
+    np.testing.assert_array_equal(clipped.transitions.action[:, 0][valid], plain.transitions.action[:, 0][valid])
+    assert float(jnp.max(jnp.where(clipped.valid[:, 1], clipped.transitions.action[:, 1, 0], -9.0))) <= 0.0
+    with pytest.raises(ValueError, match='noisy_action_clip.*action_squash="sigmoid"'):
+        CERLConfig(noisy_action_clip="sigmoid_space")
+    with pytest.raises(ValueError, match="noisy_action_clip"):
+        CERLConfig(noisy_action_clip="sigmoid")
+
+
 def test_nonfinite_transitions_are_flagged_or_dropped():
     """A task whose reward turns NaN: flagged by default, left out of the buffer with drop_nonfinite_transitions."""
     import dataclasses
