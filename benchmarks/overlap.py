@@ -3,9 +3,15 @@ each step, against each part alone, with the cycles on the default stream and on
 
 The cycles of one step have no loop of their own (their count is static), so the host can issue them and go on
 to the physics, whose solver loops it must drive; the second stream needs
-XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true and does nothing on a CPU."""
+XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true and does nothing on a CPU. `--unroll` traces the physics'
+inner loops (brax's frames, MJX's line search) and the cycles fully unrolled, so that a loop iteration holds no
+loop of its own and XLA can record it as one CUDA graph, where `--xla_gpu_command_buffer_scheduling_mode=CONCURRENT`
+may run the updates' kernels beside the physics'."""
 import argparse
+import contextlib
+import functools
 import json
+import time
 
 import jax
 import jax.numpy as jnp
@@ -16,8 +22,40 @@ from cerl_jax.config import CERLConfig
 from phases import full_buffer, never_ending, on_side_stream, seconds
 
 
-def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int):
-    """The four loops of `steps` iterations: physics, updates, both on one stream, both on two streams."""
+@contextlib.contextmanager
+def unrolled_loops():
+    """Within it, `lax.scan` and `lax.fori_loop` of a static length trace fully unrolled (the same computation)."""
+    scan, fori_loop = jax.lax.scan, jax.lax.fori_loop
+
+    def static(*bounds):
+        return all(isinstance(b, int) for b in bounds)
+
+    def unrolled_fori_loop(lower, upper, body, init, **kwargs):
+        return fori_loop(lower, upper, body, init, **(dict(kwargs, unroll=True) if static(lower, upper) else kwargs))
+
+    jax.lax.scan, jax.lax.fori_loop = functools.partial(scan, unroll=True), unrolled_fori_loop
+    try:
+        yield
+    finally:
+        jax.lax.scan, jax.lax.fori_loop = scan, fori_loop
+
+
+def traced_unrolled(fn):
+    """`fn` whose loops of a static length trace unrolled (`unrolled_loops`)."""
+    def wrapped(*args):
+        with unrolled_loops():
+            return fn(*args)
+    return wrapped
+
+
+def while_loops(compiled) -> int:
+    """While loops in a compiled program's optimised HLO (XLA may have unrolled or removed some)."""
+    return compiled.as_text().count(" while(")
+
+
+def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int, unroll: bool = False):
+    """The four loops of `steps` iterations: physics, updates, both on one stream, both on two streams; with
+    `unroll`, each iteration's physics and cycles hold no loop of their own."""
     nets = cerl.task_networks(task, config)
     learners = portfolio.init_portfolio(jax.random.PRNGKey(0), nets, task.obs_size, config)
     buffer = full_buffer(config, task, jax.random.PRNGKey(1))
@@ -32,6 +70,9 @@ def programs(task, config: CERLConfig, envs_: int, steps: int, cycles: int):
     def updates(learners, i):
         return portfolio.train(learners, buffer, jax.random.fold_in(jax.random.PRNGKey(4), i), cycles, nets,
                                config)[0]
+
+    if unroll:
+        physics, updates = traced_unrolled(physics), traced_unrolled(updates)
 
     side = on_side_stream(updates)
 
@@ -54,21 +95,26 @@ def main():
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--small", action="store_true", help="tiny networks and buffer (a CPU check of the script)")
     p.add_argument("--only", default=None, help="comma-separated subset of the loops")
+    p.add_argument("--unroll", action="store_true", help="each iteration's physics and cycles without loops of "
+                                                         "their own (unrolled)")
     a = p.parse_args()
     config = CERLConfig()
     if a.small:
         config = config.replace(hidden_sizes=(16, 16), buffer_capacity=20_000)
     task = never_ending(envs.make(a.task))
-    times = {}
-    for name, (fn, *args) in programs(task, config, a.envs, a.steps, a.cycles).items():
+    times, loops, compile_s = {}, {}, {}
+    for name, (fn, *args) in programs(task, config, a.envs, a.steps, a.cycles, a.unroll).items():
         if a.only and name not in a.only.split(","):
             continue
         try:
-            first, best = seconds(jax.jit(fn), *args, repeats=a.repeats)  # the first includes the compile
+            start = time.perf_counter()
+            compiled = jax.jit(fn).lower(*args).compile()
+            compile_s[name], loops[name] = round(time.perf_counter() - start, 1), while_loops(compiled)
+            first, best = seconds(compiled, *args, repeats=a.repeats)
             times[name] = round(first, 2), round(best, 4)
         except Exception as error:  # an XLA that cannot place the work on a second stream says so here
             times[name] = f"{type(error).__name__}: {str(error)[:300]}"
-        print(name, times[name], flush=True)
+        print(name, times[name], f"compile {compile_s.get(name)} s, {loops.get(name)} while loops", flush=True)
     ms = {n: 1000 * t[1] / a.steps for n, t in times.items() if isinstance(t, tuple)}
     if {"physics", "updates", "both_two_streams"} <= set(ms):
         hidden = ms["physics"] + ms["updates"] - ms["both_two_streams"]
@@ -80,7 +126,8 @@ def main():
         print(f"two streams hid {ms['hidden_by_two_streams'] / min(ms['physics'], ms['updates']):.0%} of the "
               "shorter part")
     print(json.dumps(dict(device=jax.devices()[0].device_kind, task=a.task, envs=a.envs, steps=a.steps,
-                          cycles=a.cycles, seconds=times, per_iteration_ms=ms)))
+                          cycles=a.cycles, unroll=a.unroll, seconds=times, per_iteration_ms=ms,
+                          compile_s=compile_s, while_loops=loops)))
 
 
 if __name__ == "__main__":

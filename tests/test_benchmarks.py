@@ -213,3 +213,16 @@ def test_shared_update_counts_keep_each_members_debt_within_its_bound():
     # a member that has ended holds its debt and no longer counts towards the shared count
     total, left = lockstep.shared_update_cycles([{1: 100}, {1: 300, 2: 300}], 100.0)
     assert (total, left) == (200.0 + 400.0, 100.0)
+
+
+def test_unrolled_loops_trace_static_loops_unrolled_and_compute_the_same():
+    def fn(x, n):
+        x = jax.lax.scan(lambda c, _: (jnp.sin(c) + 1.0, None), x, None, length=5)[0]
+        x = jax.lax.fori_loop(0, 4, lambda i, c: c * 0.5 + i, x)
+        return jax.lax.fori_loop(0, n, lambda i, c: c + 1.0, x)  # a traced count stays a loop
+    x, n = jnp.arange(3.0), jnp.int32(2)
+    rolled = jax.jit(fn).lower(x, n).compile()
+    unrolled = jax.jit(overlap.traced_unrolled(fn)).lower(x, n).compile()
+    assert overlap.while_loops(rolled) == 3 and overlap.while_loops(unrolled) == 1
+    np.testing.assert_allclose(unrolled(x, n), rolled(x, n), rtol=1e-6)
+    assert jax.lax.scan.__name__ == "scan"  # restored on leaving
