@@ -2,8 +2,12 @@
 
 XLA_FLAGS in the environment apply; no compiled program is loaded from or kept in a cache. By default the
 programs are built as `experiments/` builds them (the episodes' start states drawn by a second program,
-compiled beside the generations in another thread); `--resets inside` compiles the resets into one program."""
+compiled beside the generations in another thread); `--resets inside` compiles the resets into one program.
+`--unroll` traces every loop of a static length unrolled (`overlap.unrolled_loops`): with
+`--update_order during_rollouts --cycles_per_rollout_step N` a rollout step's physics and cycles then hold no loop
+of their own."""
 import argparse
+import contextlib
 import hashlib
 import json
 import time
@@ -14,6 +18,7 @@ import numpy as np
 import envs
 from cerl_jax import experiment, sweep
 from cerl_jax.config import CERLConfig
+from overlap import unrolled_loops
 
 
 def main():
@@ -28,17 +33,19 @@ def main():
     p.add_argument("--update_order", default="after_rollouts", help="CERLConfig.update_order")
     p.add_argument("--cycles_per_rollout_step", type=int, default=0,
                    help="CERLConfig.cycles_per_rollout_step (needs --update_order during_rollouts)")
+    p.add_argument("--unroll", action="store_true", help="loops of a static length traced unrolled")
     a = p.parse_args()
     task = envs.make(a.task, a.backend)
     config = CERLConfig(update_order=a.update_order, cycles_per_rollout_step=a.cycles_per_rollout_step)
     members = sweep.grid(config, list(range(a.seeds)))
     states = sweep.init(config, task, members)
     t0 = time.time()  # tracing, lowering and XLA's compile
-    if a.resets == "apart":
-        run, _ = experiment.compile_generations(config, task, a.generations_per_call, None, states)
-    else:
-        run = jax.jit(lambda s: sweep.run(s, config, task, a.generations_per_call), donate_argnums=0)
-        run = run.lower(states).compile()
+    with unrolled_loops() if a.unroll else contextlib.nullcontext():
+        if a.resets == "apart":
+            run, _ = experiment.compile_generations(config, task, a.generations_per_call, None, states)
+        else:
+            run = jax.jit(lambda s: sweep.run(s, config, task, a.generations_per_call), donate_argnums=0)
+            run = run.lower(states).compile()
     compile_s = time.time() - t0
     states, m = run(states)
     jax.block_until_ready(m)
@@ -56,7 +63,8 @@ def main():
     for leaf in jax.tree.leaves(states):  # the states' keys are raw uint32 arrays (jax.random.PRNGKey)
         digest.update(np.ascontiguousarray(jax.device_get(leaf)).tobytes())
     print(json.dumps(dict(task=a.task, seeds=a.seeds, resets=a.resets, update_order=a.update_order,
-                          cycles_per_rollout_step=a.cycles_per_rollout_step, device=jax.devices()[0].device_kind,
+                          cycles_per_rollout_step=a.cycles_per_rollout_step, unroll=a.unroll,
+                          device=jax.devices()[0].device_kind,
                           compile_s=round(compile_s, 1),
                           wall_s=round(dt, 1), env_steps=steps, env_steps_per_s=round(steps / dt),
                           generations=rows[-1]["gen"], final_champion=rows[-1]["champ"],
