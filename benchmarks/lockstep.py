@@ -160,7 +160,8 @@ def main():
             print(f"| {size} | {len(r)} | {np.mean(r):.2f} ({min(r):.2f}-{max(r):.2f}) | {best:.2f} - {worst:.2f} |")
     if args.shared_updates:
         member = np.mean([sum(s.values()) for s in sequences])
-        print(f"| {len(sequences)} members' updates, debt at most | update cycles, times one member's | largest debt left |")
+        print(f"| {len(sequences)} members' updates, debt at most | update cycles, times one member's "
+              "| largest debt left |")
         print("| --- | --- | --- |")
         for debt in [0.0] + [float(d) for d in args.shared_updates.split(",")]:
             total, left = shared_update_cycles(sequences, debt)
