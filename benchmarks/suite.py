@@ -176,13 +176,15 @@ def main():
         res, _ = run_json([ROOT / "benchmarks" / "portfolio_update.py"], log, a.timeout, flags)
         results.setdefault("concurrent", {})[f"update {name}"] = res
         row(f"portfolio.train (4 learners), {name}", res.get("error") or f"{res['scan_steps_per_s']:,} scan steps/s")
-        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--only", "physics,updates,both_one_stream",
-                           "--envs", PHYSICS_ENVS, "--steps", 300], log, a.timeout, flags)
-        results["concurrent"][f"loops {name}"] = res
-        ms = res.get("per_iteration_ms", {})
-        row(f"Humanoid physics / updates / both in one loop, per env step, {name}",
-            res.get("error") or " / ".join(f"{ms[k]:.3f}" if k in ms else "failed"
-                                           for k in ("physics", "updates", "both_one_stream")) + " ms")
+        for unroll in ([], ["--unroll"]) if flags == CONCURRENT else ([],):  # unrolled: one CUDA graph a step?
+            res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--only", "physics,updates,both_one_stream",
+                               "--envs", PHYSICS_ENVS, "--steps", 300, *unroll], log, a.timeout, flags)
+            label = f"{name}{', unrolled' if unroll else ''}"
+            results["concurrent"][f"loops {label}"] = res
+            ms = res.get("per_iteration_ms", {})
+            row(f"Humanoid physics / updates / both in one loop, per env step, {label}",
+                res.get("error") or " / ".join(f"{ms[k]:.3f}" if k in ms else "failed"
+                                               for k in ("physics", "updates", "both_one_stream")) + " ms")
         for repeat in ("",) if flags else ("", ", again"):  # default flags twice: is the run reproducible?
             res, _ = run_json([ROOT / "benchmarks" / "generation.py", "--steps", a.compile_steps], log, a.timeout,
                               f"{DETERMINISTIC} {flags}".strip())

@@ -109,14 +109,16 @@ def test_suite_concurrent_part_runs_each_measurement_under_each_flag(tmp_path, m
     expected = [(script, f"{suite.DETERMINISTIC} {flags}".strip() if script == "generation.py" else flags)
                 for flags in suite.CONCURRENT_FLAGS for script in scripts]
     expected.insert(3, ("generation.py", suite.DETERMINISTIC))
+    expected.insert(6, ("overlap.py", suite.CONCURRENT))  # under C the loops run unrolled too
     assert calls == expected
     table = capsys.readouterr().out.split("| measurement (X) | figure |")[1]
-    assert table.count("| 2.000 / 2.500 / failed ms |") == 3 and table.count("3,000 scan steps/s") == 3
+    assert table.count("| 2.000 / 2.500 / failed ms |") == 4 and table.count("3,000 scan steps/s") == 3
+    assert f"both in one loop, per env step, {suite.CONCURRENT}, unrolled |" in table
     assert f"Humanoid CERL generation, deterministic ops, {suite.CONCURRENT} | compile 50.0 s" in table
     assert "deterministic ops, default flags, again | compile 50.0 s, then 1,500 env steps/s over 3,000 env steps, " \
            f"final state {'a' * 16}, the same as default flags' |" in table
     assert table.count(", the same as default flags'") == 2 and table.count("NOT the same") == 1
-    assert len(json.loads((tmp_path / "results.json").read_text())["concurrent"]) == 10
+    assert len(json.loads((tmp_path / "results.json").read_text())["concurrent"]) == 11
 
 
 def test_phases_time_every_phase_of_a_generation_of_full_episodes(capsys):
