@@ -108,6 +108,13 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     assert (plan.total_steps, plan.seeds, plan.backend) == (5_000, (2018,), "mjx")
     plan = experiment.prepare(parser.parse_args(["--motivating", "--run_dir", str(tmp_path / "b")]))
     assert (plan.total_steps, plan.seeds, plan.config.gammas) == (5_000_000, flags.DEFAULT_SEEDS, (0.0, 1.0))
+    assert not plan.config.bootstrap_truncation  # gamma 1 learns the episode's return, as in the original
+    plan = experiment.prepare(parser.parse_args(["--motivating", "--algo", "td3", "--baseline_gamma", "1",
+                                                 "--run_dir", str(tmp_path / "b1")]))
+    assert (plan.config.gammas, plan.config.bootstrap_truncation, plan.total_steps) == ((1.0,), False, 5_000_000)
+    plan = experiment.prepare(parser.parse_args(["--motivating", "--bootstrap_truncation", "true",
+                                                 "--run_dir", str(tmp_path / "bt")]))
+    assert plan.config.bootstrap_truncation  # an explicit flag wins
     plan = experiment.prepare(parser.parse_args(["--algo", "td3", "--baseline_gamma", "0.98",
                                                  "--run_dir", str(tmp_path / "c")]))
     assert (plan.config.pop_size, plan.config.gammas, plan.config.rollout_size) == (0, (0.98,), 1)
