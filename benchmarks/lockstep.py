@@ -83,6 +83,11 @@ def fit_full_loops(run_dir, min_return: float) -> tuple[float, float, int, float
     return a, b, len(full), error
 
 
+def last_generation(sequences) -> int:
+    """The last generation any member of `sequences` ran: where a program of them all ends."""
+    return max(max(steps) for steps in sequences)
+
+
 def priced_seconds(sequences, generations, a: float, b: float) -> float:
     """Modelled wall-clock of `generations` of `sequences` run as one program, each priced by its busiest member."""
     return sum(a + b * busiest(sequences, g) for g in generations)
@@ -90,7 +95,7 @@ def priced_seconds(sequences, generations, a: float, b: float) -> float:
 
 def lockstep_seconds(sequences, a: float, b: float) -> float:
     """Modelled wall-clock of `sequences` run as one program, generation by generation, until all have ended."""
-    return priced_seconds(sequences, range(1, max(max(steps) for steps in sequences) + 1), a, b)
+    return priced_seconds(sequences, range(1, last_generation(sequences) + 1), a, b)
 
 
 def out_of_step_seconds(sequences, a: float, b: float) -> tuple[float, float]:
@@ -109,7 +114,7 @@ def shared_update_cycles(sequences, max_debt: float) -> tuple[float, float]:
     lockstep: Algorithm 2's one update per env step of the generation."""
     debt = np.zeros(len(sequences))
     total = 0.0
-    for g in range(1, max(max(steps) for steps in sequences) + 1):
+    for g in range(1, last_generation(sequences) + 1):
         running = np.array([g in steps for steps in sequences])
         owed = np.array([steps.get(g, 0) for steps in sequences]) + debt
         shared = np.mean(owed[running])
