@@ -1,6 +1,7 @@
 """A late-training CERL generation taken apart: the rollout loop, the buffer insert, the updates, evolution and
 the host's logging, each timed alone, against the whole generation, on a task whose episodes last their limit."""
 import argparse
+import contextlib
 import dataclasses
 import json
 import pathlib
@@ -15,6 +16,8 @@ import envs
 from cerl_jax import cerl, champion, population, portfolio, replay, rollout
 from cerl_jax.config import CERLConfig
 from cerl_jax.run_folder import MetricsLog
+
+WAYS = ("after", "during", "inside")  # the update orders of `_generations`
 
 
 def never_ending(task):
@@ -92,8 +95,10 @@ class PrintedTimes(dict):
         print(f"{name}: {value[0]:.3f} s first call, {value[1]:.4f} s after", flush=True)
 
 
-def measure(task, config: CERLConfig, repeats: int = 3, generation_only: bool = False) -> dict:
-    """Seconds of each phase of one generation in which every episode runs `max_episode_steps` steps."""
+def measure(task, config: CERLConfig, repeats: int = 3, generation_only: bool = False, ways=WAYS,
+            unroll: bool = False) -> dict:
+    """Seconds of each phase of one generation in which every episode runs `max_episode_steps` steps; `unroll`
+    traces the generations' loops of a static length unrolled (`overlap.unrolled_loops`)."""
     task = never_ending(task)
     nets = cerl.task_networks(task, config)
     limit = cerl.episode_limit(config, task)
@@ -106,7 +111,7 @@ def measure(task, config: CERLConfig, repeats: int = 3, generation_only: bool = 
     noise = jnp.concatenate([jnp.zeros(k), jnp.full(b, config.exploration_noise), jnp.zeros(tested)])
     times, steps = PrintedTimes(), (k + b) * limit
     if generation_only:
-        _generations(state, config, task, repeats, times)
+        _generations(state, config, task, repeats, times, ways, unroll)
         return dict(task=task.name, backend=task.backend, device=jax.devices()[0].device_kind, env_steps=steps,
                     updates=int(steps * config.updates_per_step), phases=_rounded(times))
 
@@ -132,7 +137,7 @@ def measure(task, config: CERLConfig, repeats: int = 3, generation_only: bool = 
     fitness = jnp.arange(k, dtype=jnp.float32)
     evolve = jax.jit(lambda key, pop: (champion.select(pop, fitness), population.evolve(key, pop, fitness, config)))
     times["selection and evolution"] = seconds(evolve, jax.random.PRNGKey(5), state.population, repeats=repeats)
-    state, whole = _generations(state, config, task, repeats, times)
+    state, whole = _generations(state, config, task, repeats, times, ways, unroll)
     metrics = jax.device_get(whole(state)[1])
     stacked = jax.tree.map(lambda x: np.asarray(x)[None, None], metrics)  # (generations, members, ...)
     with tempfile.TemporaryDirectory() as folder:
@@ -151,25 +156,31 @@ def _rounded(times: dict) -> dict:
     return {n: dict(first_s=round(f, 3), s=round(s, 4)) for n, (f, s) in times.items()}
 
 
-def _generations(state, config: CERLConfig, task, repeats: int, times: dict):
-    """Time the whole generation in each update order, and learning inside the rollout loop (the updates owed are
-    set to a full generation's, and spread evenly over the loop's steps); returns the last way's state and
-    compiled generation (the state of the ways before was donated to them)."""
+def _generations(state, config: CERLConfig, task, repeats: int, times: dict, ways=WAYS, unroll: bool = False):
+    """Time the whole generation in each of `ways`: after or during the rollouts, or inside the rollout loop (the
+    updates owed are set to a full generation's, and spread evenly over the loop's steps); returns the last way's
+    state and compiled generation (the state of the ways before was donated to them)."""
+    import overlap  # which imports this module
     limit = cerl.episode_limit(config, task)
     steps = (config.pop_size + config.rollout_size) * limit
     per_step = -(-int(steps * config.updates_per_step) // config.policy_delay // limit)  # ceil(cycles / steps)
-    ways = [("whole generation", config),
-            ("whole generation, learning during the rollouts", config.replace(update_order="during_rollouts")),
-            (f"whole generation, learning inside the rollout loop ({per_step} cycles per step)",
-             config.replace(update_order="during_rollouts", cycles_per_rollout_step=per_step))]
-    for name, cfg in ways:
+    during = config.replace(update_order="during_rollouts")
+    named = dict(after=("whole generation", config),
+                 during=("whole generation, learning during the rollouts", during),
+                 inside=(f"whole generation, learning inside the rollout loop ({per_step} cycles per step)",
+                         during.replace(cycles_per_rollout_step=per_step)))
+    for name, cfg in (named[way] for way in ways):
+        name += ", unrolled" if unroll else ""
         order = cfg.update_order
         if order == "during_rollouts" and state.pending is None:  # the state carries the transitions waiting
             state = state.replace(pending=cerl.no_pending(cfg, task))
+        if order == "after_rollouts":
+            state = state.replace(pending=None)
         # A late generation of either order runs the same number of updates: one per env step.
         owed = 0.0 if order == "after_rollouts" else float(steps * config.updates_per_step)
         start = time.perf_counter()
-        whole = jax.jit(lambda s: cerl.generation(s, cfg, task), donate_argnums=0).lower(state).compile()
+        with overlap.unrolled_loops() if unroll else contextlib.nullcontext():
+            whole = jax.jit(lambda s: cerl.generation(s, cfg, task), donate_argnums=0).lower(state).compile()
         compile_s = time.perf_counter() - start
         # Async calls XLA made of work on another stream (call-start instructions of the optimised program).
         async_calls = whole.as_text().count("call-start(")
@@ -183,7 +194,7 @@ def _generations(state, config: CERLConfig, task, repeats: int, times: dict):
 
 def table(result: dict) -> str:
     """Markdown rows: each phase's time and its share of the whole generation."""
-    whole = result["phases"]["whole generation"]["s"]
+    whole = next(t["s"] for name, t in result["phases"].items() if name.startswith("whole generation"))
     lines = [f"| phase ({result['device']}, {result['task']}, {result['env_steps']:,} env steps, "
              f"{result['updates']:,} updates per learner) | ms | share of the generation |", "| --- | --- | --- |"]
     for name, t in result["phases"].items():
@@ -201,7 +212,14 @@ def main():
     p.add_argument("--side_stream", action="store_true",
                    help="only the whole generations, the updates issued on a second GPU stream")
     p.add_argument("--whole_only", action="store_true", help="only the whole generations")
+    p.add_argument("--ways", default=",".join(WAYS),
+                   help=f"comma-separated update orders of the whole generations, of {', '.join(WAYS)}")
+    p.add_argument("--unroll", action="store_true", help="the generations' loops of a static length traced unrolled, "
+                                                         "so that with `inside` a loop step holds no loop of its own")
     a = p.parse_args()
+    ways = tuple(a.ways.split(","))
+    if not ways or set(ways) - set(WAYS):
+        p.error(f"--ways must name some of {', '.join(WAYS)}, got {a.ways!r}")
     if a.side_stream:
         portfolio.train = on_side_stream(portfolio.train, static_argnums=(4, 5))  # networks and config
     config = CERLConfig()
@@ -210,7 +228,7 @@ def main():
     if a.max_episode_steps:
         config = config.replace(max_episode_steps=a.max_episode_steps)
     task = envs.make(a.task, a.backend, config.max_episode_steps)
-    result = measure(task, config, a.repeats, generation_only=a.side_stream or a.whole_only)
+    result = measure(task, config, a.repeats, a.side_stream or a.whole_only, ways, a.unroll)
     print(table(result))
     print(json.dumps(result))
 

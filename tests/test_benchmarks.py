@@ -124,20 +124,29 @@ def test_suite_concurrent_part_runs_each_measurement_under_each_flag(tmp_path, m
 def test_phases_time_every_phase_of_a_generation_of_full_episodes(capsys):
     from cerl_jax.config import CERLConfig
     config = CERLConfig(hidden_sizes=(8, 8), buffer_capacity=2_048, batch_size=16, max_episode_steps=6)
-    result = phases.measure(envs.make("point", max_episode_steps=6), config, repeats=1)
+    ways = ("inside", "after", "during")  # any order: each way's state is made to suit it
+    result = phases.measure(envs.make("point", max_episode_steps=6), config, repeats=1, ways=ways)
     k, b = config.pop_size, config.rollout_size
     assert result["env_steps"] == (k + b) * 6 and result["loop_steps"] == 6  # every episode ran to its limit
     assert result["updates"] == (k + b) * 6 // config.policy_delay * config.policy_delay
     names = ["rollout loop, training and test envs", "rollout loop, training envs only", "buffer insert",
              "updates, cycle count known to the compiler", "updates, cycle count traced (as in a generation)",
-             "selection and evolution", "whole generation", "whole generation, learning during the rollouts",
+             "selection and evolution",
              "whole generation, learning inside the rollout loop (10 cycles per step)",  # 60 cycles, 6 steps
+             "whole generation", "whole generation, learning during the rollouts",
              "host: metrics.csv, timing.csv, TensorBoard"]
     assert list(result["phases"]) == names
     printed = capsys.readouterr().out  # each phase is printed as it is measured
     assert all(f"{name}: " in printed for name in names)
     rows = phases.table(result).splitlines()
-    assert len(rows) == 2 + len(names) and rows[2 + names.index("whole generation")].endswith("| 100% |")
+    first_way = names.index("whole generation, learning inside the rollout loop (10 cycles per step)")
+    assert len(rows) == 2 + len(names) and rows[2 + first_way].endswith("| 100% |")  # shares of the first way
+
+
+def test_phases_refuses_an_unknown_way(monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["phases.py", "--ways", "after,sideways"])
+    with pytest.raises(SystemExit, match="2"):  # argparse's usage error, before anything compiles
+        phases.main()
 
 
 def _run_folder(path, steps_by_seed, elapsed):
