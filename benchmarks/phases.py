@@ -193,7 +193,7 @@ def _generations(state, config: CERLConfig, task, repeats: int, times: dict, way
 
 
 def table(result: dict) -> str:
-    """Markdown rows: each phase's time and its share of the whole generation."""
+    """Markdown rows: each phase's time and its share of the first whole generation measured."""
     whole = next(t["s"] for name, t in result["phases"].items() if name.startswith("whole generation"))
     lines = [f"| phase ({result['device']}, {result['task']}, {result['env_steps']:,} env steps, "
              f"{result['updates']:,} updates per learner) | ms | share of the generation |", "| --- | --- | --- |"]
@@ -218,7 +218,7 @@ def main():
                                                          "so that with `inside` a loop step holds no loop of its own")
     a = p.parse_args()
     ways = tuple(a.ways.split(","))
-    if not ways or set(ways) - set(WAYS):
+    if set(ways) - set(WAYS):
         p.error(f"--ways must name some of {', '.join(WAYS)}, got {a.ways!r}")
     if a.side_stream:
         portfolio.train = on_side_stream(portfolio.train, static_argnums=(4, 5))  # networks and config

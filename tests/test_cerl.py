@@ -259,7 +259,8 @@ def test_loop_steps_count_the_loop_and_the_generation_logs_its_loops(monkeypatch
     real = rollout.run_episodes
     monkeypatch.setattr(rollout, "run_episodes", recording)
     for concurrent_test in (True, False):
-        config = CONFIG.replace(concurrent_test=concurrent_test)
+        # no updates: run eagerly they would take most of a minute, and the loop steps do not depend on them
+        config = CONFIG.replace(concurrent_test=concurrent_test, updates_per_step=0.0)
         batches.clear()
         with jax.disable_jit():
             _, m = cerl.generation(cerl.init(jax.random.PRNGKey(3), config, TASK), config, TASK)
