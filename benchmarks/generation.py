@@ -3,11 +3,10 @@
 XLA_FLAGS in the environment apply; no compiled program is loaded from or kept in a cache. By default the
 programs are built as `experiments/` builds them (the episodes' start states drawn by a second program,
 compiled beside the generations in another thread); `--resets inside` compiles the resets into one program.
-`--unroll` traces every loop of a static length unrolled (`overlap.unrolled_loops`): with
+`--unroll` traces every loop of a static length unrolled (`phases.unrolled_loops`): with
 `--update_order during_rollouts --cycles_per_rollout_step N` a rollout step's physics and cycles then hold no loop
 of their own."""
 import argparse
-import contextlib
 import hashlib
 import json
 import time
@@ -18,7 +17,7 @@ import numpy as np
 import envs
 from cerl_jax import experiment, sweep
 from cerl_jax.config import CERLConfig
-from overlap import unrolled_loops
+from phases import unrolled_loops
 
 
 def main():
@@ -40,7 +39,7 @@ def main():
     members = sweep.grid(config, list(range(a.seeds)))
     states = sweep.init(config, task, members)
     t0 = time.time()  # tracing, lowering and XLA's compile
-    with unrolled_loops() if a.unroll else contextlib.nullcontext():
+    with unrolled_loops(a.unroll):
         if a.resets == "apart":
             run, _ = experiment.compile_generations(config, task, a.generations_per_call, None, states)
         else:

@@ -8,8 +8,6 @@ inner loops (brax's frames, MJX's line search) and the cycles fully unrolled, so
 loop of its own and XLA can record it as one CUDA graph, where `--xla_gpu_command_buffer_scheduling_mode=CONCURRENT`
 may run the updates' kernels beside the physics'."""
 import argparse
-import contextlib
-import functools
 import json
 import time
 
@@ -19,25 +17,7 @@ import jax.numpy as jnp
 import envs
 from cerl_jax import cerl, portfolio
 from cerl_jax.config import CERLConfig
-from phases import full_buffer, never_ending, on_side_stream, seconds
-
-
-@contextlib.contextmanager
-def unrolled_loops():
-    """Within it, `lax.scan` and `lax.fori_loop` of a static length trace fully unrolled (the same computation)."""
-    scan, fori_loop = jax.lax.scan, jax.lax.fori_loop
-
-    def static(*bounds):
-        return all(isinstance(b, int) for b in bounds)
-
-    def unrolled_fori_loop(lower, upper, body, init, **kwargs):
-        return fori_loop(lower, upper, body, init, **(dict(kwargs, unroll=True) if static(lower, upper) else kwargs))
-
-    jax.lax.scan, jax.lax.fori_loop = functools.partial(scan, unroll=True), unrolled_fori_loop
-    try:
-        yield
-    finally:
-        jax.lax.scan, jax.lax.fori_loop = scan, fori_loop
+from phases import full_buffer, never_ending, on_side_stream, seconds, unrolled_loops
 
 
 def traced_unrolled(fn):

@@ -3,6 +3,7 @@ the host's logging, each timed alone, against the whole generation, on a task wh
 import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import pathlib
 import tempfile
@@ -87,6 +88,28 @@ def on_side_stream(fn, static_argnums=()):
     return wrapped
 
 
+@contextlib.contextmanager
+def unrolled_loops(enabled: bool = True):
+    """Within it, `lax.scan` and `lax.fori_loop` of a static length trace fully unrolled (the same computation);
+    with `enabled` False it changes nothing."""
+    if not enabled:
+        yield
+        return
+    scan, fori_loop = jax.lax.scan, jax.lax.fori_loop
+
+    def static(*bounds):
+        return all(isinstance(b, int) for b in bounds)
+
+    def unrolled_fori_loop(lower, upper, body, init, **kwargs):
+        return fori_loop(lower, upper, body, init, **(dict(kwargs, unroll=True) if static(lower, upper) else kwargs))
+
+    jax.lax.scan, jax.lax.fori_loop = functools.partial(scan, unroll=True), unrolled_fori_loop
+    try:
+        yield
+    finally:
+        jax.lax.scan, jax.lax.fori_loop = scan, fori_loop
+
+
 class PrintedTimes(dict):
     """{phase: (first s, best s)} that prints each phase as it is measured, so a run cut short shows what it got."""
 
@@ -98,7 +121,7 @@ class PrintedTimes(dict):
 def measure(task, config: CERLConfig, repeats: int = 3, generation_only: bool = False, ways=WAYS,
             unroll: bool = False) -> dict:
     """Seconds of each phase of one generation in which every episode runs `max_episode_steps` steps; `unroll`
-    traces the generations' loops of a static length unrolled (`overlap.unrolled_loops`)."""
+    traces the generations' loops of a static length unrolled (`unrolled_loops`)."""
     task = never_ending(task)
     nets = cerl.task_networks(task, config)
     limit = cerl.episode_limit(config, task)
@@ -160,7 +183,6 @@ def _generations(state, config: CERLConfig, task, repeats: int, times: dict, way
     """Time the whole generation in each of `ways`: after or during the rollouts, or inside the rollout loop (the
     updates owed are set to a full generation's, and spread evenly over the loop's steps); returns the last way's
     state and compiled generation (the state of the ways before was donated to them)."""
-    import overlap  # which imports this module
     limit = cerl.episode_limit(config, task)
     steps = (config.pop_size + config.rollout_size) * limit
     per_step = -(-int(steps * config.updates_per_step) // config.policy_delay // limit)  # ceil(cycles / steps)
@@ -179,7 +201,7 @@ def _generations(state, config: CERLConfig, task, repeats: int, times: dict, way
         # A late generation of either order runs the same number of updates: one per env step.
         owed = 0.0 if order == "after_rollouts" else float(steps * config.updates_per_step)
         start = time.perf_counter()
-        with overlap.unrolled_loops() if unroll else contextlib.nullcontext():
+        with unrolled_loops(unroll):
             whole = jax.jit(lambda s: cerl.generation(s, cfg, task), donate_argnums=0).lower(state).compile()
         compile_s = time.perf_counter() - start
         # Async calls XLA made of work on another stream (call-start instructions of the optimised program).

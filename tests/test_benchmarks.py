@@ -237,3 +237,5 @@ def test_unrolled_loops_trace_static_loops_unrolled_and_compute_the_same():
     assert overlap.while_loops(rolled) == 3 and overlap.while_loops(unrolled) == 1
     np.testing.assert_allclose(unrolled(x, n), rolled(x, n), rtol=1e-6)
     assert jax.lax.scan.__name__ == "scan"  # restored on leaving
+    with phases.unrolled_loops(False):  # the switch off: the loops as they are
+        assert overlap.while_loops(jax.jit(fn).lower(x, n).compile()) == 3
