@@ -194,10 +194,9 @@ def _generations(state, config: CERLConfig, task, repeats: int, times: dict, way
     for name, cfg in (named[way] for way in ways):
         name += ", unrolled" if unroll else ""
         order = cfg.update_order
-        if order == "during_rollouts" and state.pending is None:  # the state carries the transitions waiting
-            state = state.replace(pending=cerl.no_pending(cfg, task))
-        if order == "after_rollouts":
-            state = state.replace(pending=None)
+        waits = cerl.keeps_pending(cfg)  # whether the state carries the transitions waiting
+        if waits != (state.pending is not None):
+            state = state.replace(pending=cerl.no_pending(cfg, task) if waits else None)
         # A late generation of either order runs the same number of updates: one per env step.
         owed = 0.0 if order == "after_rollouts" else float(steps * config.updates_per_step)
         start = time.perf_counter()
