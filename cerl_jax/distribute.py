@@ -14,6 +14,7 @@ from cerl_jax.config import CERLConfig
 AXIS = "members"
 BY_MEMBER = PartitionSpec(AXIS)  # stacked states: the leading member axis split over the devices
 BY_MEMBER_PER_GENERATION = PartitionSpec(None, AXIS)  # metrics and start states, (generations, members, ...)
+REPLICATED = PartitionSpec()  # every device holds the whole value
 
 
 def initialize(coordinator: str, num_processes: int, process_id: int):
@@ -83,10 +84,10 @@ def start_program(config: CERLConfig, task, num_generations: int, mesh: jax.shar
     return jax.jit(local)
 
 
-def run_program(config: CERLConfig, task, num_generations: int, mesh: jax.sharding.Mesh, budget: int | None = None):
-    """A jitted `sweep.run` from the states and the `start_program` start states, where each device advances its
-    own members; no communication between devices."""
-    local = jax.shard_map(lambda s, x: sweep.run(s, config, task, num_generations, budget, x), mesh=mesh,
-                          in_specs=(BY_MEMBER, BY_MEMBER_PER_GENERATION),
+def run_program(config: CERLConfig, task, num_generations: int, mesh: jax.sharding.Mesh):
+    """A jitted `sweep.run` from the states, the `start_program` start states and the budget (env steps, traced;
+    None: no member holds), where each device advances its own members; no communication between devices."""
+    local = jax.shard_map(lambda s, x, budget: sweep.run(s, config, task, num_generations, budget, x), mesh=mesh,
+                          in_specs=(BY_MEMBER, BY_MEMBER_PER_GENERATION, REPLICATED),
                           out_specs=(BY_MEMBER, BY_MEMBER_PER_GENERATION), check_vma=False)
-    return jax.jit(local, donate_argnums=0)
+    return jax.jit(lambda states, starts, budget=None: local(states, starts, budget), donate_argnums=0)

@@ -232,6 +232,13 @@ def _members_key(members: list) -> str:
     return json.dumps(_jsonable(members))
 
 
+def _replicated(mesh):
+    """Where a value every member reads lives: on every device of the mesh, or on this process's first."""
+    if mesh is None:
+        return _placement(None)
+    return jax.sharding.NamedSharding(mesh, distribute.REPLICATED)
+
+
 def _placement(mesh):
     """Where the stacked states live: split over the mesh's devices by member, or on this process's first."""
     if mesh is None:
@@ -281,29 +288,33 @@ def _last_tested(scores, previous: list) -> list:
     return latest
 
 
-def compile_generations(config: CERLConfig, task, generations: int, budget: int, states, mesh=None):
+def compile_generations(config: CERLConfig, task, generations: int, budget: int | None, states, mesh=None):
     """The compiled, state-donating call of `generations` generations of every member (each holding once it
-    has `budget` env steps), and its compile time; with a mesh, each device advances its own members. The
-    episodes' start states come from a second program, compiled beside it in another thread, so that the
+    has `budget` env steps; None: none holds), and its compile time; with a mesh, each device advances its own
+    members. The budget is an argument of the compiled program, so a run extended to a larger budget reuses it.
+    The episodes' start states come from a second program, compiled beside it in another thread, so that the
     resets' physics is not compiled into the larger one."""
-    key = (config, task, generations, budget, jax.tree.structure(states),
+    key = (config, task, generations, budget is None, jax.tree.structure(states),
            tuple((x.shape, x.dtype) for x in jax.tree.leaves(states)), mesh)
     if key not in _PROGRAMS:
         start = time.perf_counter()
         if mesh is None:
             draw = jax.jit(lambda s: sweep.next_starts(s, config, task, generations))
-            step = jax.jit(lambda s, x: sweep.run(s, config, task, generations, budget, x), donate_argnums=0)
+            step = jax.jit(lambda s, x, b: sweep.run(s, config, task, generations, b, x), donate_argnums=0)
         else:
             draw = distribute.start_program(config, task, generations, mesh)
-            step = distribute.run_program(config, task, generations, mesh, budget)
+            step = distribute.run_program(config, task, generations, mesh)
         drawing = draw.lower(states)
         placed = _placement(None) if mesh is None else distribute.start_sharding(mesh)
         starts = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=placed), drawing.out_info)
-        running = step.lower(states, starts)
+        limit = None if budget is None else jax.ShapeDtypeStruct((), np.int32, sharding=_replicated(mesh))
+        running = step.lower(states, starts, limit)
         with concurrent.futures.ThreadPoolExecutor(2) as pool:
             draw, step = pool.map(lambda lowered: lowered.compile(), (drawing, running))
-        _PROGRAMS[key] = (lambda s: step(s, draw(s))), time.perf_counter() - start
-    return _PROGRAMS[key]
+        _PROGRAMS[key] = (draw, step), time.perf_counter() - start
+    (draw, step), compile_s = _PROGRAMS[key]
+    limit = None if budget is None else np.int32(budget)
+    return (lambda s: step(s, draw(s), limit)), compile_s
 
 
 def _summary(plan: Plan, states, progress: dict, timing: dict) -> dict:

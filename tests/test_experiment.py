@@ -218,6 +218,7 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch
     with open(run_dir / "timing.csv", "a") as file:
         file.write("99,1")
     experiment._PROGRAMS.clear()  # as a new process: the generation comes from the compilation cache
+    compiled = sorted(p.name for p in cache.iterdir())
     record = json.loads((run_dir / "config.json").read_text())
     older = dict(record["code"][0], version="0.0.1")
     record["code"] = [older]  # as if an older version had started the run
@@ -226,6 +227,8 @@ def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch
         summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET), "--compilation_cache", str(cache)])
     finally:
         xla_setup.use_compilation_cache(None)  # back to the suite's folder
+    # The budget is an argument of the compiled generation: the larger one needed no second program.
+    assert sorted(p.name for p in cache.iterdir()) == compiled
     # Members that held at the first budget carry on from where they were: the same rows, in another order.
     by_member = lambda path: sorted(path.read_text().splitlines(), key=lambda line: line.split(",")[:1])
     assert by_member(run_dir / "metrics.csv") == by_member(full_dir / "metrics.csv")
