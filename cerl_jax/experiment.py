@@ -290,12 +290,14 @@ def _last_tested(scores, previous: list) -> list:
 
 def compile_generations(config: CERLConfig, task, generations: int, budget: int | None, states, mesh=None):
     """The compiled, state-donating call of `generations` generations of every member (each holding once it
-    has `budget` env steps; None: none holds), and its compile time; with a mesh, each device advances its own
-    members. The budget is an argument of the compiled program, so a run extended to a larger budget reuses it.
+    has `budget` env steps; None: none holds), and the seconds this call spent compiling it (0 where this process
+    had compiled it before); with a mesh, each device advances its own members. The budget is an argument of the
+    compiled program, so a run extended to a larger budget reuses it.
     The episodes' start states come from a second program, compiled beside it in another thread, so that the
     resets' physics is not compiled into the larger one."""
     key = (config, task, generations, budget is None, jax.tree.structure(states),
            tuple((x.shape, x.dtype) for x in jax.tree.leaves(states)), mesh)
+    compile_s = 0.0
     if key not in _PROGRAMS:
         start = time.perf_counter()
         if mesh is None:
@@ -311,8 +313,9 @@ def compile_generations(config: CERLConfig, task, generations: int, budget: int 
         running = step.lower(states, starts, limit)
         with concurrent.futures.ThreadPoolExecutor(2) as pool:
             draw, step = pool.map(lambda lowered: lowered.compile(), (drawing, running))
-        _PROGRAMS[key] = (draw, step), time.perf_counter() - start
-    (draw, step), compile_s = _PROGRAMS[key]
+        _PROGRAMS[key] = draw, step
+        compile_s = time.perf_counter() - start
+    draw, step = _PROGRAMS[key]
     limit = None if budget is None else np.int32(budget)
     return (lambda s: step(s, draw(s), limit)), compile_s
 

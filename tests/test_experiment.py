@@ -274,6 +274,16 @@ def test_resume_refuses_a_different_run(full_run, argv, named, capsys, no_execut
     assert "error:" in err and named in err and "differs" in err
 
 
+def test_a_run_resumed_to_a_larger_budget_reuses_its_compiled_generation(full_run, tmp_path):
+    """The budget is an argument of the compiled generation: this process compiled it once, for the first budget."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(full_run[0], run_dir)
+    programs = len(experiment._PROGRAMS)
+    summary = run_main(["--resume", str(run_dir), "--total_steps", str(BUDGET + 300)])
+    assert summary["compile_s"] == 0.0 and len(experiment._PROGRAMS) == programs
+    assert summary["finished"] and min(m["env_steps"] for m in summary["members"]) >= BUDGET + 300
+
+
 def test_resume_at_budget_adds_nothing(full_run):
     run_dir, summary = full_run
     before = (run_dir / "metrics.csv").read_text()
