@@ -142,6 +142,7 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     (["--sweep", "gammas=0.9:0.99"], "gammas"),
     (["--backend", "mjx"], "backend"),
     (["--total_steps", "0"], "total_steps"),
+    (["--total_steps", "2147483000"], "int32"),  # past what an int32 counter holds once a generation runs over
     (["--stop_after", "0"], "stop_after"),
     (["--algo", "td3", "--td3_episodes", "0"], "td3_episodes"),
     (["--td3_episodes", "4"], "td3_episodes"),
