@@ -191,7 +191,8 @@ def prepare(args) -> Plan:
     # Env steps are counted in int32, and a member's last generation may run past the budget by a whole batch.
     most_steps = np.iinfo(np.int32).max - cerl.batch_size(config) * config.max_episode_steps
     if total_steps > most_steps:
-        raise UsageError(f"--total_steps must be at most {most_steps} (env steps are counted in int32), got {total_steps}")
+        raise UsageError(f"--total_steps must be at most {most_steps} (env steps are counted in int32), "
+                         f"got {total_steps}")
     stop_after = getattr(args, "stop_after", None)
     if stop_after is not None and not stop_after > 0:
         raise UsageError(f"--stop_after must be a positive number of minutes, got {stop_after}")
