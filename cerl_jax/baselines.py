@@ -31,6 +31,9 @@ def configure(algorithm: str, config: CERLConfig, gamma: float | None = None, td
                          "(the td3 baseline's episodes per generation)")
     if td3_episodes != 1 and algorithm != "td3":
         raise ValueError(f"td3_episodes={td3_episodes} applies to the td3 baseline only, not to {algorithm!r}")
+    if gamma is not None and algorithm not in ("td3", "erl"):
+        raise ValueError(f"gamma={gamma} applies to the td3 and erl baselines only, not to {algorithm!r}"
+                         + (" (its discounts are config.gammas)" if algorithm == "cerl" else ""))
     gamma = 0.99 if gamma is None else gamma
     if algorithm == "td3":
         return td3(config, gamma, td3_episodes)

@@ -173,6 +173,9 @@ def prepare(args) -> Plan:
     seeds = tuple(int(s) for s in setting("seeds", DEFAULT_SEEDS))
     sweeps = parse_sweep(args.sweep) if args.sweep else {
         name: [tuple(v) if name == "gammas" else v for v in values] for name, values in setting("sweep", {}).items()}
+    if gamma is not None and algo not in ("td3", "erl"):
+        raise UsageError(f"--baseline_gamma applies to --algo td3 and erl only, not {algo}"
+                         + (" (CERL's discounts are --gammas)" if algo == "cerl" else ""))
     try:
         config = baselines.configure(algo, config_from_args(args, base_config), gamma, td3_episodes)
         members = sweep.grid(config, seeds, sweeps)
@@ -491,9 +494,9 @@ def main(task_name: str, total_steps: int, description: str | None = None, prese
             parser.error(str(error))
     try:
         plan = prepare(args)
+        xla_setup.use_compilation_cache(args.compilation_cache)
     except UsageError as error:
         parser.error(str(error))
-    xla_setup.use_compilation_cache(args.compilation_cache)
     try:
         return execute(plan)
     except (NonFiniteError, CheckpointError) as error:

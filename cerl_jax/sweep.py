@@ -29,6 +29,11 @@ def grid(config: CERLConfig, seeds: Sequence[int], overrides: Mapping[str, Seque
                                  f"config.gammas={config.gammas}")
     if not seeds:
         raise ValueError("a sweep needs at least one seed")
+    # A repeated seed or value would repeat a member, and count one run twice in the seeds' statistics.
+    for name, values in dict(seeds=[int(s) for s in seeds], **overrides).items():
+        repeated = sorted({repr(v) for v in values if list(values).count(v) > 1})
+        if repeated:
+            raise ValueError(f"{name} lists {', '.join(repeated)} more than once: members would repeat each other")
     names = list(overrides)
     return [dict(seed=int(seed), **dict(zip(names, combo)))
             for seed in seeds for combo in itertools.product(*(overrides[n] for n in names))]

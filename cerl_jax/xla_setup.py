@@ -1,6 +1,7 @@
 """What XLA is told before a run compiles: the folder of compiled programs and the XLA_FLAGS switches."""
 import os
 import pathlib
+import warnings
 
 import jax
 from jax.experimental.compilation_cache import compilation_cache as jax_cache
@@ -9,9 +10,22 @@ from cerl_jax.flags import CONCURRENT_KERNELS, DEFAULT_COMPILATION_CACHE, DETERM
 
 
 def use_compilation_cache(folder: str | None):
-    """Keeps compiled programs in `folder` (None: $CERL_JAX_COMPILATION_CACHE or the default; "off": none)."""
-    folder = folder or os.environ.get("CERL_JAX_COMPILATION_CACHE") or DEFAULT_COMPILATION_CACHE
+    """Keeps compiled programs in `folder` (None: $CERL_JAX_COMPILATION_CACHE or the default; "off": none).
+    A folder that cannot be written is a UsageError where it was named, and no cache (with a warning) by default."""
+    named = folder or os.environ.get("CERL_JAX_COMPILATION_CACHE")
+    folder = named or DEFAULT_COMPILATION_CACHE
     path = None if folder == "off" else str(pathlib.Path(folder).expanduser())
+    if path is not None:
+        try:
+            pathlib.Path(path).mkdir(parents=True, exist_ok=True)
+            if not os.access(path, os.W_OK | os.X_OK):
+                raise PermissionError(f"no permission to write in {path}")
+        except OSError as error:
+            if named:
+                raise UsageError(f"--compilation_cache {folder}: cannot keep compiled programs there ({error}); "
+                                 "name a folder that can be written, or off") from None
+            warnings.warn(f"compiled programs are not kept: the default folder {path} cannot be written ({error})")
+            path = None
     if jax.config.jax_compilation_cache_dir != path:
         jax_cache.set_cache_dir(path)
         jax_cache.reset_cache()  # takes effect even after earlier compilations in this process

@@ -332,6 +332,10 @@ def test_sweep_rejects_shape_changing_or_invalid_values():
         sweep.grid(CONFIG, [0], {"value_alpha": [0.5, 2.0]})
     with pytest.raises(ValueError, match="entries"):
         sweep.grid(CONFIG, [0], {"gammas": [(0.9,)]})
+    with pytest.raises(ValueError, match="seeds lists 3 more than once"):
+        sweep.grid(CONFIG, [3, 4, 3])
+    with pytest.raises(ValueError, match="ucb_c lists 0.9 more than once"):
+        sweep.grid(CONFIG, [0], {"ucb_c": [0.9, 5.0, 0.9]})
 
 
 @pytest.mark.parametrize("algorithm", ["td3", "ea"])
@@ -362,6 +366,9 @@ def test_td3_baseline_can_step_several_episodes_per_generation():
         baselines.configure("td3", CONFIG, td3_episodes=0)
     with pytest.raises(ValueError, match="td3 baseline only"):
         baselines.configure("erl", CONFIG, td3_episodes=2)
+    for algorithm in ("cerl", "ea"):  # their discounts are config.gammas (none for ea), not the baselines' gamma
+        with pytest.raises(ValueError, match="td3 and erl baselines only"):
+            baselines.configure(algorithm, CONFIG, gamma=0.9)
 
 
 def test_sigmoid_space_clip_keeps_the_learner_rollouts_in_the_originals_range():

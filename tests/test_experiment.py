@@ -142,6 +142,10 @@ def test_presets_baselines_and_explicit_flags(tmp_path):
     (["--sweep", "gammas=0.9:0.99"], "gammas"),
     (["--backend", "mjx"], "backend"),
     (["--total_steps", "0"], "total_steps"),
+    (["--seeds", "1,2,1"], "seeds lists 1"),
+    (["--sweep", "ucb_c=0,5,0"], "ucb_c lists 0.0"),
+    (["--baseline_gamma", "0.9"], "--baseline_gamma"),
+    (["--algo", "ea", "--baseline_gamma", "0.9"], "--baseline_gamma"),
     (["--total_steps", "2147483000"], "int32"),  # past what an int32 counter holds once a generation runs over
     (["--stop_after", "0"], "stop_after"),
     (["--algo", "td3", "--td3_episodes", "0"], "td3_episodes"),
@@ -156,6 +160,25 @@ def test_bad_values_are_usage_errors_before_compiling(argv, named, tmp_path, cap
     err = capsys.readouterr().err
     assert "error:" in err and named in err
     assert not (tmp_path / "run").exists()
+
+
+def test_an_unwritable_compilation_cache_is_a_usage_error_where_named_and_none_by_default(tmp_path, capsys,
+                                                                                         no_execute, monkeypatch):
+    unwritable = tmp_path / "a_file" / "xla"  # below a file: no folder can be made there
+    unwritable.parent.write_text("")
+    with pytest.raises(SystemExit) as exit_info:
+        run_main(["--run_dir", str(tmp_path / "run"), "--compilation_cache", str(unwritable)])
+    assert exit_info.value.code == 2 and "--compilation_cache" in capsys.readouterr().err
+    monkeypatch.delenv("CERL_JAX_COMPILATION_CACHE")
+    monkeypatch.setattr(xla_setup, "DEFAULT_COMPILATION_CACHE", str(unwritable))
+    try:
+        with pytest.warns(UserWarning, match="not kept"):
+            assert xla_setup.use_compilation_cache(None) is None
+        assert jax.config.jax_compilation_cache_dir is None
+    finally:
+        monkeypatch.undo()
+        xla_setup.use_compilation_cache(None)  # back to the suite's folder
+    assert jax.config.jax_compilation_cache_dir == os.environ["CERL_JAX_COMPILATION_CACHE"]
 
 
 def test_run_folder_contents(full_run):
