@@ -351,6 +351,16 @@ def main(argv=None):
                              f"(its seeds: {', '.join(map(str, held))})")
     if not (args.out or args.allocation_table or args.score_table):
         parser.error("give --out FILE.png, --allocation_table FILE.md, --score_table FILE.md or several")
+    formats = plt.figure().canvas.get_supported_filetypes()
+    plt.close("all")
+    if args.out and pathlib.Path(args.out).suffix.lstrip(".").lower() not in formats:
+        parser.error(f"--out {args.out}: name an image file ending in one of .{', .'.join(sorted(formats))}")
+    for output in (args.out, args.allocation_table, args.score_table):
+        try:  # the folders of the outputs, made as the experiments make their run folders
+            if output:
+                pathlib.Path(output).parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            parser.error(f"cannot write {output}: {error}")
     if args.out:
         plot(args.run_dirs, args.out, args.metric, args.against, args.pool, until, seeds)
         print(f"wrote {args.out}")

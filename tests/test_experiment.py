@@ -362,6 +362,12 @@ def test_plot(full_run, tmp_path):
         "learner test 1"
     with pytest.raises(SystemExit):
         plot.main([str(full_run[0]), "--out", str(out), "--metric", "champion_scor"])
+    with pytest.raises(SystemExit):  # not an image format: refused before plotting
+        plot.main([str(full_run[0]), "--out", str(tmp_path / "curves.txt")])
+    assert not (tmp_path / "curves.txt").exists()
+    nested = tmp_path / "figures" / "curves.svg"  # the folder is made
+    plot.main([str(full_run[0]), "--out", str(nested)])
+    assert nested.read_text().lstrip().startswith("<?xml")
     # The allocation table: each learner's share of all rollouts at the end, from the learner_count columns, a
     # row per swept c (the members of seeds 1 and 2 with c = 0, and those with c = 5).
     rates_by = plot.allocation_rates(full_run[0])
