@@ -50,7 +50,9 @@ def main():
     else:
         compiled = jax.jit(lambda l, b, k: portfolio.train(l, b, k, cycles, nets, config)[0])
         train = lambda l, k: compiled(l, buf, k)
-    t = time.time(); learners = jax.block_until_ready(train(learners, jax.random.PRNGKey(2))); compile_s = time.time() - t
+    t = time.time()
+    learners = jax.block_until_ready(train(learners, jax.random.PRNGKey(2)))
+    compile_s = time.time() - t
     t = time.time(); jax.block_until_ready(train(learners, jax.random.PRNGKey(3))); dt = time.time() - t
     steps = cycles * config.policy_delay
     print(json.dumps(dict(impl="cerl_jax", learners=a.learners, device=jax.devices()[0].device_kind,

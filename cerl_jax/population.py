@@ -73,6 +73,8 @@ def _tournament(bits, fitness):
 
 def tournament_select(key, fitness, num: int, tournament_size: int):
     """`num` winners, each the fittest of `tournament_size` members drawn with replacement (the original used 3)."""
+    if tournament_size < 1:
+        raise ValueError(f"tournament_size must be >= 1, got {tournament_size}")
     return _tournament(_bits(key, (num, tournament_size)), fitness)
 
 

@@ -52,9 +52,17 @@ def add(buffer: ReplayBuffer, transitions, mask) -> ReplayBuffer:
     num_rows = mask.shape[0]
     if num_rows > capacity:
         raise ValueError(f"cannot add a batch of {num_rows} rows to a replay buffer of capacity {capacity}")
-    for leaf in jax.tree.leaves(transitions):
+    if jax.tree.structure(transitions) != jax.tree.structure(buffer.data):
+        raise ValueError(f"transitions {jax.tree.structure(transitions)} do not have the structure of the buffer's "
+                         f"{jax.tree.structure(buffer.data)}")
+    for (path, leaf), stored in zip(jax.tree_util.tree_flatten_with_path(transitions)[0],
+                                    jax.tree.leaves(buffer.data)):
+        name = jax.tree_util.keystr(path)
         if leaf.shape[:1] != (num_rows,):
-            raise ValueError(f"transition leaf with shape {leaf.shape} does not match mask length {num_rows}")
+            raise ValueError(f"transitions{name} with shape {leaf.shape} does not match mask length {num_rows}")
+        if leaf.shape[1:] != stored.shape[1:]:
+            raise ValueError(f"transitions{name} has rows of shape {leaf.shape[1:]}, the buffer stores "
+                             f"{stored.shape[1:]}")
 
     offsets = jnp.cumsum(mask, dtype=jnp.int32) - 1
     num_valid = jnp.sum(mask, dtype=jnp.int32)

@@ -157,7 +157,8 @@ def test_probs_are_finite_and_sum_to_one(values, counts, c):
 
 
 @settings(max_examples=30, deadline=None)
-@given(scores=st.lists(st.floats(0, float(np.finfo(np.float32).max), width=32) | st.just(float("inf")), min_size=3, max_size=3))
+@given(scores=st.lists(st.floats(0, float(np.finfo(np.float32).max), width=32) | st.just(float("inf")),
+                       min_size=3, max_size=3))
 def test_probs_of_arbitrary_scores_are_valid(scores):
     probs = np.asarray(probs_jit(jnp.array(scores, jnp.float32)))
     assert np.all(np.isfinite(probs)) and np.all(probs >= 0)

@@ -278,7 +278,8 @@ def test_sweep_of_two_seeds_equals_separate_runs():
         alone = cerl.init(jax.random.PRNGKey(members[i]["seed"]), CONFIG, TASK, hp)
         for g in range(2):
             alone, alone_metrics = step_fn(CONFIG)(alone)
-            for a, b in zip(jax.tree.leaves(alone_metrics), jax.tree.leaves(jax.tree.map(lambda x: x[g, i], swept_metrics))):
+            member_metrics = jax.tree.map(lambda x: x[g, i], swept_metrics)
+            for a, b in zip(jax.tree.leaves(alone_metrics), jax.tree.leaves(member_metrics)):
                 np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
         for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(jax.tree.map(lambda x: x[i], swept))):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

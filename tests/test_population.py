@@ -80,6 +80,8 @@ def test_tournament_of_one_is_uniform():
 
 def test_large_tournament_picks_the_best():
     assert np.mean(selected_ranks(100) == 0) > 0.99
+    with pytest.raises(ValueError, match="tournament_size must be >= 1, got 0"):
+        P.tournament_select(jax.random.PRNGKey(0), jnp.arange(5.0), 3, 0)
 
 
 # ---- crossover ----

@@ -176,7 +176,8 @@ def test_train_runs_traced_number_of_cycles_and_vmaps_over_seeds():
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     step, carry = pf.interleaved_train(port, buf, jax.random.PRNGKey(3), 2, 3, NETS, CONFIG)
     assert int(step(carry)[2]) == 0  # fewer left than one step runs: the loop leaves them to the finish
-    seeds = jax.vmap(lambda k: pf.init_portfolio(k, NETS, OBS, CONFIG, (0.9, 0.99)))(jax.random.split(jax.random.PRNGKey(7), 3))
+    seeds = jax.vmap(lambda k: pf.init_portfolio(k, NETS, OBS, CONFIG, (0.9, 0.99)))(
+        jax.random.split(jax.random.PRNGKey(7), 3))
     keys = jax.random.split(jax.random.PRNGKey(8), 3)
     swept = jax.jit(jax.vmap(lambda p, k: pf.train(p, buf, k, 2, NETS, CONFIG)[0]))(seeds, keys)
     one = run(jax.tree.map(lambda x: x[1], seeds), keys[1], 2)

@@ -181,6 +181,18 @@ def test_too_large_batch_raises():
         jax.jit(replay.add)(buffer, marked_batch(np.arange(1, 6)), np.ones(5, bool))
 
 
+def test_rows_of_another_shape_or_structure_are_refused_naming_the_field():
+    buffer = replay.init(example_transition(), 8)
+    wide = marked_batch(np.arange(1, 4))
+    wide = wide.replace(obs=np.zeros((3, OBS_DIM + 1), np.float32))
+    with pytest.raises(ValueError, match=r"transitions\.obs has rows of shape \(4,\), the buffer stores \(3,\)"):
+        replay.add(buffer, wide, np.ones(3, bool))
+    with pytest.raises(ValueError, match="structure"):
+        replay.add(buffer, {"obs": np.zeros((3, OBS_DIM), np.float32)}, np.ones(3, bool))
+    with pytest.raises(ValueError, match=r"transitions\.reward with shape \(2,\) does not match mask length 3"):
+        replay.add(buffer, marked_batch(np.arange(1, 4)).replace(reward=np.zeros(2, np.float32)), np.ones(3, bool))
+
+
 def test_donated_add_matches_plain_add():
     buffer = replay.init(example_transition(), 6)
     batch, mask = marked_batch(np.arange(1, 5)), np.array([1, 0, 1, 1], bool)
