@@ -12,7 +12,8 @@ from cerl_jax.flags import CONCURRENT_KERNELS, DEFAULT_COMPILATION_CACHE, DETERM
 def use_compilation_cache(folder: str | None):
     """Keeps compiled programs in `folder` (None: $CERL_JAX_COMPILATION_CACHE or the default; "off": none).
     A folder that cannot be written is a UsageError where it was named, and no cache (with a warning) by default."""
-    named = folder or os.environ.get("CERL_JAX_COMPILATION_CACHE")
+    from_env = None if folder else os.environ.get("CERL_JAX_COMPILATION_CACHE")
+    named = folder or from_env
     folder = named or DEFAULT_COMPILATION_CACHE
     path = None if folder == "off" else str(pathlib.Path(folder).expanduser())
     if path is not None:
@@ -22,7 +23,8 @@ def use_compilation_cache(folder: str | None):
                 raise PermissionError(f"no permission to write in {path}")
         except OSError as error:
             if named:
-                raise UsageError(f"--compilation_cache {folder}: cannot keep compiled programs there ({error}); "
+                source = f"$CERL_JAX_COMPILATION_CACHE={named}" if from_env else f"--compilation_cache {named}"
+                raise UsageError(f"{source}: cannot keep compiled programs there ({error}); "
                                  "name a folder that can be written, or off") from None
             warnings.warn(f"compiled programs are not kept: the default folder {path} cannot be written ({error})")
             path = None

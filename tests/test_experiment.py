@@ -169,6 +169,9 @@ def test_an_unwritable_compilation_cache_is_a_usage_error_where_named_and_none_b
     with pytest.raises(SystemExit) as exit_info:
         run_main(["--run_dir", str(tmp_path / "run"), "--compilation_cache", str(unwritable)])
     assert exit_info.value.code == 2 and "--compilation_cache" in capsys.readouterr().err
+    monkeypatch.setenv("CERL_JAX_COMPILATION_CACHE", str(unwritable))
+    with pytest.raises(xla_setup.UsageError, match=r"^\$CERL_JAX_COMPILATION_CACHE=.*cannot keep"):
+        xla_setup.use_compilation_cache(None)
     monkeypatch.delenv("CERL_JAX_COMPILATION_CACHE")
     monkeypatch.setattr(xla_setup, "DEFAULT_COMPILATION_CACHE", str(unwritable))
     try:
