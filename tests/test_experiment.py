@@ -230,10 +230,14 @@ def test_sweep_members_and_columns(full_run):
     assert strip(rows[0]) == strip(rows[1]) and strip(rows[0]) != strip(rows[2])
 
 
-def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch):
+def test_resume_reproduces_the_uninterrupted_run(full_run, tmp_path, monkeypatch, request):
     full_dir, _ = full_run
     run_dir, cache = tmp_path / "run", tmp_path / "compiled"
     monkeypatch.setattr(experiment, "_PROGRAMS", {})  # compile here, not reuse the fixture's program
+    # Every program is kept, however fast it compiled: one near the suite's threshold is kept in one run only.
+    min_compile_s = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    request.addfinalizer(lambda: jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s))
     run_main(TINY + ["--run_dir", str(run_dir), "--compilation_cache", str(cache)], total_steps=500)
     assert any(cache.iterdir())  # the resumed run loads the compiled generation instead of compiling it
     # Crash after the latest checkpoint: its folder is lost and metrics.csv ends in a torn row.
