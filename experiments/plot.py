@@ -156,14 +156,36 @@ def metric_name(metric: str, record: dict) -> str:
 
 def named_curves(run_dirs, metric: str, against: str = "steps", pool: bool = False, until: float | None = None,
                  seeds=None):
-    """[(name, curves)] of every run folder's labels; a label shared by several folders gets the folder's name,
-    unless `pool` joins the seeds of same-labelled folders into one curve."""
+    """[(name, curves)] of every run folder's labels; a label shared by several folders gets the settings in which
+    they differ (or, if none, the folder's name), unless `pool` joins the seeds of same-labelled folders."""
     runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric, against, until, seeds)) for d in run_dirs]
     if pool:
         return pooled(runs)
-    labels = [label for _, curves in runs for label in curves]
-    return [(f"{label} ({run_dir.name})" if labels.count(label) > 1 else label, curves)
-            for run_dir, curves_by_label in runs for label, curves in curves_by_label.items()]
+    folders = {}
+    for run_dir, curves_by_label in runs:
+        for label in curves_by_label:
+            folders.setdefault(label, []).append(run_dir)
+    names = {(d, label): label for label, dirs in folders.items() for d in dirs}
+    for label, dirs in folders.items():
+        if len(dirs) > 1:
+            records = [json.loads((d / "config.json").read_text()) for d in dirs]
+            for run_dir, settings in zip(dirs, differing_settings(records)):
+                names[run_dir, label] = " ".join([label, *settings])
+            if len({names[d, label] for d in dirs}) < len(dirs):  # no setting tells them apart
+                names.update({(d, label): f"{label} ({d.name})" for d in dirs})
+    return [(names[run_dir, label], curves) for run_dir, curves_by_label in runs
+            for label, curves in curves_by_label.items()]
+
+
+# Settings of the tests alone, which change nothing trained.
+TEST_SETTINGS = ("test_episodes", "test_every", "concurrent_test")
+
+
+def differing_settings(records) -> list:
+    """Each record's 'name=value' of the config fields that not every record shares, tests' settings left out."""
+    shared = set.intersection(*(set(r["config"]) for r in records)) - set(TEST_SETTINGS)
+    differ = sorted(n for n in shared if len({json.dumps(r["config"][n]) for r in records}) > 1)
+    return [[f"{n}={r['config'][n]}" for n in differ] for r in records]
 
 
 def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "steps", pool: bool = False,

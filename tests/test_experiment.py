@@ -460,6 +460,20 @@ def test_plot_pools_the_seeds_of_folders_with_the_same_settings(full_run, tmp_pa
     assert plot.run_label(swept) == "td3 episodes=10"
 
 
+def test_plot_names_same_labelled_folders_by_the_settings_they_differ_in(full_run, tmp_path):
+    plot = load_script("plot")
+    first = full_run[0]
+    tau = json.loads((first / "config.json").read_text())["config"]["tau"]
+    other = _copy_run(first, tmp_path / "other", tau=0.5, test_every=7)  # the tests' settings name nothing
+    names = [name for name, _ in plot.named_curves([first, other], "champion_score")]
+    assert names == [f"cerl ucb_c=0.0 tau={tau}", f"cerl ucb_c=5.0 tau={tau}", "cerl ucb_c=0.0 tau=0.5",
+                     "cerl ucb_c=5.0 tau=0.5"]
+    same = _copy_run(first, tmp_path / "same", seeds=[11, 12], test_every=7)  # no trained setting differs
+    names = [name for name, _ in plot.named_curves([first, same], "champion_score")]
+    assert names == [f"cerl ucb_c=0.0 ({first.name})", f"cerl ucb_c=5.0 ({first.name})", "cerl ucb_c=0.0 (same)",
+                     "cerl ucb_c=5.0 (same)"]
+
+
 def test_allocation_table_of_a_gamma_sweep_has_a_row_per_gamma_set(tmp_path):
     plot = load_script("plot")
     run_dir = tmp_path / "swept"
