@@ -2,11 +2,16 @@
 score table (mean and 95% CI at given env steps and over the last tested generations) and allocation table."""
 import argparse
 import csv
+import dataclasses
+import importlib.util
 import json
+import os
 import pathlib
 import sys
+import textwrap
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -15,6 +20,11 @@ import numpy as np  # noqa: E402
 # Two-sided 95% Student t quantiles for 1..30 degrees of freedom; 1.96 beyond.
 T_95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
         2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+# Curve names longer than this put the legend below the axes.
+LEGEND_INSIDE_CHARS = 50
+# Settings of the tests alone, which change nothing trained.
+TEST_SETTINGS = ("test_episodes", "test_every", "concurrent_test")
 
 
 def x_column(metric: str) -> str:
@@ -105,7 +115,8 @@ def mean_ci(curves, num_points: int = 200):
 
 
 def check_poolable(run_dirs):
-    """Raises SystemExit unless the folders ran the same task and config, each seed in one folder only."""
+    """Raises SystemExit unless the folders ran the same task and config (tests' settings aside), each seed in one
+    folder only."""
     records = [(d, json.loads((pathlib.Path(d) / "config.json").read_text())) for d in run_dirs]
     first_dir, first = records[0]
     seen = {}
@@ -114,7 +125,7 @@ def check_poolable(run_dirs):
             if record.get(key) != first.get(key):
                 raise SystemExit(f"error: --pool: {run_dir} and {first_dir} differ in {key}")
         shared = set(record["config"]) & set(first["config"])
-        differ = sorted(n for n in shared if record["config"][n] != first["config"][n])
+        differ = sorted(n for n in shared - set(TEST_SETTINGS) if record["config"][n] != first["config"][n])
         if differ:
             raise SystemExit(f"error: --pool: {run_dir} and {first_dir} differ in {', '.join(differ)}")
         newer = sorted(set(record["config"]) ^ set(first["config"]))
@@ -134,12 +145,14 @@ def check_poolable(run_dirs):
 
 
 def pooled(runs):
-    """[(label, curves)] with the curves of one label over all folders joined (checked by check_poolable)."""
+    """[(name, curves)] with the curves of one name (label and differing settings, `setting_names`) over all
+    folders joined (checked by check_poolable)."""
+    names = setting_names(runs)
     joined, folders = {}, {}
     for run_dir, curves_by_label in runs:
         for label, curves in curves_by_label.items():
-            joined.setdefault(label, []).extend(curves)
-            folders.setdefault(label, []).append(run_dir)
+            joined.setdefault(names[run_dir, label], []).extend(curves)
+            folders.setdefault(names[run_dir, label], []).append(run_dir)
     for run_dirs in folders.values():
         check_poolable(run_dirs)
     return list(joined.items())
@@ -156,36 +169,48 @@ def metric_name(metric: str, record: dict) -> str:
 
 def named_curves(run_dirs, metric: str, against: str = "steps", pool: bool = False, until: float | None = None,
                  seeds=None):
-    """[(name, curves)] of every run folder's labels; a label shared by several folders gets the settings in which
-    they differ (or, if none, the folder's name), unless `pool` joins the seeds of same-labelled folders."""
+    """[(name, curves)] of every run folder's labels, named as in `setting_names`; folders of the same name get
+    their folder's name too, unless `pool` joins their seeds into one curve."""
     runs = [(pathlib.Path(d), load_curves(pathlib.Path(d), metric, against, until, seeds)) for d in run_dirs]
     if pool:
         return pooled(runs)
+    names = setting_names(runs)
+    counts = {name: list(names.values()).count(name) for name in names.values()}
+    return [(names[d, label] + (f" ({d.name})" if counts[names[d, label]] > 1 else ""), curves)
+            for d, curves_by_label in runs for label, curves in curves_by_label.items()]
+
+
+def setting_names(runs) -> dict:
+    """{(folder, label): name}: the label, and for a label that several folders share, the trained settings in
+    which those folders differ (e.g. 'td3 gamma=0.99 episodes=10 noisy_action_clip=sigmoid_space')."""
     folders = {}
     for run_dir, curves_by_label in runs:
         for label in curves_by_label:
             folders.setdefault(label, []).append(run_dir)
-    names = {(d, label): label for label, dirs in folders.items() for d in dirs}
+    names = {}
     for label, dirs in folders.items():
-        if len(dirs) > 1:
-            records = [json.loads((d / "config.json").read_text()) for d in dirs]
-            for run_dir, settings in zip(dirs, differing_settings(records)):
-                names[run_dir, label] = " ".join([label, *settings])
-            if len({names[d, label] for d in dirs}) < len(dirs):  # no setting tells them apart
-                names.update({(d, label): f"{label} ({d.name})" for d in dirs})
-    return [(names[run_dir, label], curves) for run_dir, curves_by_label in runs
-            for label, curves in curves_by_label.items()]
-
-
-# Settings of the tests alone, which change nothing trained.
-TEST_SETTINGS = ("test_episodes", "test_every", "concurrent_test")
+        records = [json.loads((d / "config.json").read_text()) for d in dirs]
+        for run_dir, settings in zip(dirs, differing_settings(records)):
+            names[run_dir, label] = " ".join([label, *settings])
+    return names
 
 
 def differing_settings(records) -> list:
-    """Each record's 'name=value' of the config fields that not every record shares, tests' settings left out."""
-    shared = set.intersection(*(set(r["config"]) for r in records)) - set(TEST_SETTINGS)
-    differ = sorted(n for n in shared if len({json.dumps(r["config"][n]) for r in records}) > 1)
-    return [[f"{n}={r['config'][n]}" for n in differ] for r in records]
+    """Each record's 'name=value' of the config fields whose values differ, tests' settings left out; a field that
+    an older record lacks counts at its default, which keeps the earlier behaviour."""
+    fields = set.union(*(set(r["config"]) for r in records)) - set(TEST_SETTINGS)
+    defaults = config_defaults() if any(fields - set(r["config"]) for r in records) else {}
+    configs = [{n: r["config"].get(n, defaults.get(n)) for n in fields} for r in records]
+    differ = sorted(n for n in fields if len({json.dumps(c[n]) for c in configs}) > 1)
+    return [[f"{n}={c[n]}" for n in differ] for c in configs]
+
+
+def config_defaults() -> dict:
+    """{field: default} of CERLConfig, as config.json records them."""
+    if importlib.util.find_spec("cerl_jax") is None:  # run from a checkout without installing
+        sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from cerl_jax.config import CERLConfig
+    return json.loads(json.dumps({f.name: f.default for f in dataclasses.fields(CERLConfig)}))
 
 
 def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "steps", pool: bool = False,
@@ -196,7 +221,7 @@ def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "ste
     records = {pathlib.Path(d): json.loads((pathlib.Path(d) / "config.json").read_text()) for d in run_dirs}
     tasks = sorted({record["task"] for record in records.values()})
     figure, axis = plt.subplots(figsize=(7, 4.5))
-    labels = []
+    labels, lines = [], []
     for column in metrics:
         named = named_curves(records, column, against, pool, until, seeds)
         suffix = f": {metric_name(column, next(iter(records.values())))}" if len(metrics) > 1 else ""
@@ -209,16 +234,23 @@ def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "ste
                 f"{len(curves)} seed(s)"
             grid, mean, half = mean_ci(tested)
             labels.append(f"{name}{suffix}, {counted}")
-            line, = axis.plot(grid, mean, label=labels[-1])
+            lines += axis.plot(grid, mean, label=labels[-1])
+            line = lines[-1]
             axis.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
     axis.set_xlabel("environment steps" if against == "steps" else "wall-clock seconds (compile included)")
     axis.set_ylabel(metric_name(metrics[0], next(iter(records.values()))) if len(metrics) == 1 else "score")
     axis.set_title(", ".join(tasks))
-    if labels:
+    if against == "steps":
+        axis.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: steps_label(x) if x > 0 else
+                                                                       f"{x:g}"))
+    if labels and max(map(len, labels)) > LEGEND_INSIDE_CHARS:  # long names (differing settings) go below the axes
+        axis.legend(lines, [textwrap.fill(label, 90) for label in labels], fontsize="small", loc="upper center",
+                    bbox_to_anchor=(0.5, -0.19))
+    elif labels:
         axis.legend(fontsize="small")
     axis.grid(alpha=0.3)
     figure.tight_layout()
-    figure.savefig(out, dpi=120)
+    figure.savefig(out, dpi=120, bbox_inches="tight")
     plt.close(figure)
     return labels
 
@@ -327,7 +359,8 @@ def main(argv=None):
                         help="x axis: env steps, or the run's wall-clock from timing.csv (default: %(default)s)")
     parser.add_argument("--pool", action="store_true",
                         help="join the seeds of run folders with the same algorithm and settings into one curve "
-                             "(and one allocation row): for programs split over jobs by seed")
+                             "(and one allocation row): for programs split over jobs by seed; folders that differ "
+                             "in settings stay separate curves, named by those settings")
     parser.add_argument("--score_table", metavar="FILE.md",
                         help="also write each curve's mean +- 95%% CI at the --at env steps and over its last "
                              "tested generations")

@@ -472,6 +472,18 @@ def test_plot_names_same_labelled_folders_by_the_settings_they_differ_in(full_ru
     names = [name for name, _ in plot.named_curves([first, same], "champion_score")]
     assert names == [f"cerl ucb_c=0.0 ({first.name})", f"cerl ucb_c=5.0 ({first.name})", "cerl ucb_c=0.0 (same)",
                      "cerl ucb_c=5.0 (same)"]
+    # Pooled, the folders of the same settings join and the other stays apart, named by its settings.
+    pooled = dict(plot.named_curves([first, same, other], "champion_score", pool=True))
+    assert sorted(pooled) == [f"cerl ucb_c=0.0 tau={tau}", "cerl ucb_c=0.0 tau=0.5", f"cerl ucb_c=5.0 tau={tau}",
+                              "cerl ucb_c=5.0 tau=0.5"]
+    assert [len(pooled[f"cerl ucb_c=0.0 tau={t}"]) for t in (tau, 0.5)] == [4, 2]
+    # A record from before a field existed counts it at its default (the behaviour it kept).
+    older = _copy_run(first, tmp_path / "older", seeds=[41, 42])
+    record = json.loads((older / "config.json").read_text())
+    del record["config"]["tau"]
+    (older / "config.json").write_text(json.dumps(record))
+    names = [name for name, _ in plot.named_curves([older, other], "champion_score")][::2]
+    assert names == [f"cerl ucb_c=0.0 tau={CERLConfig().tau}", "cerl ucb_c=0.0 tau=0.5"]
 
 
 def test_allocation_table_of_a_gamma_sweep_has_a_row_per_gamma_set(tmp_path):
