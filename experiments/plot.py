@@ -303,15 +303,16 @@ def allocation_rates(run_dir: pathlib.Path, until: float | None = None, seeds=No
 
 
 def allocation_table(run_dirs, pool: bool = False, until: float | None = None, seeds=None) -> str:
-    """Markdown table (the paper's Table 1): mean +- std over seeds (no std for one seed) of each learner's share; with
-    `pool`, one row per task and algorithm over all its folders. Columns name the gammas when every row has the
-    same; otherwise they are learner indices and each row names its gammas."""
+    """Markdown table (the paper's Table 1): mean +- std over seeds (no std for one seed) of each learner's share;
+    with `pool`, one row per task, algorithm and settings over all its folders. Columns name the gammas when every
+    row has the same; otherwise they are learner indices and each row names its gammas."""
     groups = [[pathlib.Path(d)] for d in run_dirs]
-    if pool:  # one row per task and algorithm
+    if pool:  # one row per task, algorithm and settings
+        records = {d: json.loads((d / "config.json").read_text()) for d in map(pathlib.Path, run_dirs)}
+        names = setting_names([(d, {run_label(record): None}) for d, record in records.items()])
         by_kind = {}
-        for run_dir in map(pathlib.Path, run_dirs):
-            record = json.loads((run_dir / "config.json").read_text())
-            by_kind.setdefault((record["task"], run_label(record)), []).append(run_dir)
+        for run_dir, record in records.items():
+            by_kind.setdefault((record["task"], names[run_dir, run_label(record)]), []).append(run_dir)
         groups = list(by_kind.values())
         for folders in groups:
             check_poolable(folders)

@@ -477,6 +477,8 @@ def test_plot_names_same_labelled_folders_by_the_settings_they_differ_in(full_ru
     assert sorted(pooled) == [f"cerl ucb_c=0.0 tau={tau}", "cerl ucb_c=0.0 tau=0.5", f"cerl ucb_c=5.0 tau={tau}",
                               "cerl ucb_c=5.0 tau=0.5"]
     assert [len(pooled[f"cerl ucb_c=0.0 tau={t}"]) for t in (tau, 0.5)] == [4, 2]
+    rows = plot.allocation_table([first, same, other], pool=True).splitlines()[2:]  # a row per settings and ucb_c
+    assert len(rows) == 4 and sum("4 seed(s)" in row for row in rows) == 2
     # A record from before a field existed counts it at its default (the behaviour it kept).
     older = _copy_run(first, tmp_path / "older", seeds=[41, 42])
     record = json.loads((older / "config.json").read_text())
