@@ -1,6 +1,7 @@
 """Champion score against env steps or wall-clock (mean and 95% CI over seeds, one curve per run folder), the
 score table (mean and 95% CI at given env steps and over the last tested generations) and allocation table."""
 import argparse
+import collections
 import csv
 import dataclasses
 import importlib.util
@@ -175,7 +176,7 @@ def named_curves(run_dirs, metric: str, against: str = "steps", pool: bool = Fal
     if pool:
         return pooled(runs)
     names = setting_names(runs)
-    counts = {name: list(names.values()).count(name) for name in names.values()}
+    counts = collections.Counter(names.values())
     return [(names[d, label] + (f" ({d.name})" if counts[names[d, label]] > 1 else ""), curves)
             for d, curves_by_label in runs for label, curves in curves_by_label.items()]
 
@@ -183,14 +184,14 @@ def named_curves(run_dirs, metric: str, against: str = "steps", pool: bool = Fal
 def setting_names(runs) -> dict:
     """{(folder, label): name}: the label, and for a label that several folders share, the trained settings in
     which those folders differ (e.g. 'td3 gamma=0.99 episodes=10 noisy_action_clip=sigmoid_space')."""
+    records = {run_dir: json.loads((run_dir / "config.json").read_text()) for run_dir, _ in runs}
     folders = {}
     for run_dir, curves_by_label in runs:
         for label in curves_by_label:
             folders.setdefault(label, []).append(run_dir)
     names = {}
     for label, dirs in folders.items():
-        records = [json.loads((d / "config.json").read_text()) for d in dirs]
-        for run_dir, settings in zip(dirs, differing_settings(records)):
+        for run_dir, settings in zip(dirs, differing_settings([records[d] for d in dirs])):
             names[run_dir, label] = " ".join([label, *settings])
     return names
 
@@ -234,15 +235,14 @@ def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "ste
                 f"{len(curves)} seed(s)"
             grid, mean, half = mean_ci(tested)
             labels.append(f"{name}{suffix}, {counted}")
-            lines += axis.plot(grid, mean, label=labels[-1])
-            line = lines[-1]
+            line, = axis.plot(grid, mean, label=labels[-1])
+            lines.append(line)
             axis.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
     axis.set_xlabel("environment steps" if against == "steps" else "wall-clock seconds (compile included)")
     axis.set_ylabel(metric_name(metrics[0], next(iter(records.values()))) if len(metrics) == 1 else "score")
     axis.set_title(", ".join(tasks))
     if against == "steps":
-        axis.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: steps_label(x) if x > 0 else
-                                                                       f"{x:g}"))
+        axis.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: steps_label(x)))
     if labels and max(map(len, labels)) > LEGEND_INSIDE_CHARS:  # long names (differing settings) go below the axes
         axis.legend(lines, [textwrap.fill(label, 90) for label in labels], fontsize="small", loc="upper center",
                     bbox_to_anchor=(0.5, -0.19))
