@@ -204,6 +204,8 @@ def prepare(args) -> Plan:
     except ValueError as error:
         raise UsageError(f"--devices: {error}") from None
 
+    check_memory(config, _task(task, backend, config.max_episode_steps), members, control["devices"])
+
     if resume:
         if args.run_dir and pathlib.Path(args.run_dir).resolve() != resume.resolve():
             raise UsageError("--run_dir and --resume name different folders")
@@ -227,6 +229,33 @@ def prepare(args) -> Plan:
         if latest_checkpoint(run_dir) is None:
             raise UsageError(f"--resume {run_dir}: no checkpoint in {run_dir / 'checkpoints'}")
     return plan
+
+
+def device_memory() -> tuple[int | None, str]:
+    """The bytes each of this process's devices can allocate (a CPU: the host's memory; None: unknown), and their
+    kind."""
+    devices = jax.local_devices()
+    limits = [(device.memory_stats() or {}).get("bytes_limit") for device in devices]
+    if all(limits):
+        return min(limits), devices[0].device_kind
+    if devices[0].platform == "cpu" and hasattr(os, "sysconf"):
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"), "cpu"
+    return None, devices[0].device_kind
+
+
+def check_memory(config: CERLConfig, task, members: list, devices: int):
+    """Raises UsageError if the members' run states alone exceed the memory of the devices they are spread over."""
+    limit, kind = device_memory()
+    total, buffers = sweep.state_bytes(config, task, members)
+    per_device = len(members) // devices
+    need = total // len(members) * per_device
+    if limit is not None and need > limit:
+        gb = lambda n: f"{n / 1e9:.2f} GB"  # noqa: E731
+        raise UsageError(
+            f"the run's states alone need {gb(need)} on each device ({per_device} member(s) of "
+            f"{gb(total // len(members))}, {gb(buffers // len(members))} of it the replay buffer of --buffer_capacity "
+            f"{config.buffer_capacity}), more than the {gb(limit)} a {kind} device can allocate; run fewer members "
+            "(--seeds, --sweep), spread them over more devices (--devices) or lower --buffer_capacity")
 
 
 # ---------------------------------------------------------------- execution

@@ -53,6 +53,13 @@ def init(config: CERLConfig, task, members: Sequence[Mapping]) -> cerl.CERLState
     return jax.jit(jax.vmap(lambda k, h, g: cerl.init(k, config, task, h, g)))(keys, stacked, gammas)
 
 
+def state_bytes(config: CERLConfig, task, members: Sequence[Mapping]) -> tuple[int, int]:
+    """Bytes of the members' stacked run states, and of their replay buffers among them, found without allocating."""
+    states = jax.eval_shape(lambda: init(config, task, members))
+    size = lambda tree: sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))  # noqa: E731
+    return size(states), size(states.buffer)
+
+
 def generation(states: cerl.CERLState, config: CERLConfig, task, budget=None, starts=None):
     """One generation of every sweep member; with `budget`, members that have taken that many env steps hold.
     `starts`: the members' start states of this generation (from `next_starts`), or None to reset inside."""
