@@ -243,13 +243,15 @@ def plot(run_dirs, out: str, metric: str = "champion_score", against: str = "ste
     axis.set_title(", ".join(tasks))
     if against == "steps":
         axis.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: steps_label(x)))
-    if labels and max(map(len, labels)) > LEGEND_INSIDE_CHARS:  # long names (differing settings) go below the axes
-        axis.legend(lines, [textwrap.fill(label, 90) for label in labels], fontsize="small", loc="upper center",
-                    bbox_to_anchor=(0.5, -0.19))
-    elif labels:
-        axis.legend(fontsize="small")
     axis.grid(alpha=0.3)
-    figure.tight_layout()
+    if labels and max(map(len, labels)) > LEGEND_INSIDE_CHARS:  # long names (differing settings) go below the axes
+        figure.set_layout_engine("constrained")  # which keeps the legend clear of the axis label
+        figure.legend(lines, [textwrap.fill(label, 90) for label in labels], fontsize="small",
+                      loc="outside lower center")
+    else:
+        if labels:
+            axis.legend(fontsize="small")
+        figure.tight_layout()
     figure.savefig(out, dpi=120, bbox_inches="tight")
     plt.close(figure)
     return labels

@@ -488,6 +488,20 @@ def test_plot_names_same_labelled_folders_by_the_settings_they_differ_in(full_ru
     assert names == [f"cerl ucb_c=0.0 tau={CERLConfig().tau}", "cerl ucb_c=0.0 tau=0.5"]
 
 
+def test_a_legend_of_long_names_goes_below_the_axis_label(full_run, tmp_path, monkeypatch):
+    plot = load_script("plot")
+    first = full_run[0]
+    other = _copy_run(first, tmp_path / "other", tau=0.5, actor_lr=0.01, critic_lr=0.01, exploration_noise=0.3)
+    figures = []
+    monkeypatch.setattr(plot.plt, "close", figures.append)  # keeps the drawn figure to measure
+    labels = plot.plot([first, other], str(tmp_path / "long.png"))
+    assert len(labels) == 4 and max(map(len, labels)) > plot.LEGEND_INSIDE_CHARS
+    renderer = figures[0].canvas.get_renderer()
+    legend, axis = figures[0].legends[0], figures[0].axes[0]
+    assert not axis.get_legend()  # one legend, the figure's
+    assert legend.get_window_extent(renderer).y1 < axis.xaxis.label.get_window_extent(renderer).y0
+
+
 def test_allocation_table_of_a_gamma_sweep_has_a_row_per_gamma_set(tmp_path):
     plot = load_script("plot")
     run_dir = tmp_path / "swept"
