@@ -244,9 +244,11 @@ def device_memory() -> tuple[int | None, str]:
 
 
 def check_memory(config: CERLConfig, task, members: list, devices: int):
-    """Raises UsageError if the members' run states alone exceed the memory of the devices they are spread over."""
+    """Raises UsageError if the members' run states alone exceed the memory of the devices they are spread over.
+    It traces the members' init program, whose trace `execute` then reuses to initialise or restore them."""
     limit, kind = device_memory()
-    total, buffers = sweep.state_bytes(config, task, members)
+    mesh = distribute.member_mesh(devices) if devices > 1 else None  # as `execute` places them
+    total, buffers = sweep.state_bytes(jax.eval_shape(_init_program(config, task, _members_key(members), mesh)))
     per_device = len(members) // devices
     need = total // len(members) * per_device
     if limit is not None and need > limit:

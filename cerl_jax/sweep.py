@@ -53,9 +53,9 @@ def init(config: CERLConfig, task, members: Sequence[Mapping]) -> cerl.CERLState
     return jax.jit(jax.vmap(lambda k, h, g: cerl.init(k, config, task, h, g)))(keys, stacked, gammas)
 
 
-def state_bytes(config: CERLConfig, task, members: Sequence[Mapping]) -> tuple[int, int]:
-    """Bytes of the members' stacked run states, and of their replay buffers among them, found without allocating."""
-    states = jax.eval_shape(lambda: init(config, task, members))
+def state_bytes(states: cerl.CERLState) -> tuple[int, int]:
+    """Bytes of stacked run states (arrays, or their shapes from `jax.eval_shape(init, ...)`), and of their replay
+    buffers among them."""
     size = lambda tree: sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))  # noqa: E731
     return size(states), size(states.buffer)
 

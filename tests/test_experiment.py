@@ -742,15 +742,17 @@ def test_states_beyond_the_devices_memory_are_a_usage_error_before_compiling(tmp
     config = CERLConfig(hidden_sizes=(16,), pop_size=4, gammas=(0.9, 0.99), batch_size=16, buffer_capacity=2000)
     task = envs.make("point")
     members = sweep.grid(config, [1, 2])
-    total, buffers = sweep.state_bytes(config, task, members)
-    assert total == sum(x.nbytes for x in jax.tree.leaves(sweep.init(config, task, members)))  # as allocated
+    states = sweep.init(config, task, members)
+    total, buffers = sweep.state_bytes(jax.eval_shape(lambda: sweep.init(config, task, members)))
+    assert (total, buffers) == sweep.state_bytes(states)  # the shapes count what is allocated
+    assert total == sum(x.nbytes for x in jax.tree.leaves(states))
     # Per member: obs and next obs (4 each), action (2) and reward as float32, two end flags, position and size.
     assert buffers == 2 * (2000 * ((4 + 4 + 2 + 1) * 4 + 2) + 2 * 4)
     limit, kind = experiment.device_memory()
     assert limit > 2**20 and kind == "cpu"  # the host's memory
     argv = TINY + ["--run_dir", str(tmp_path / "run")]  # four members
     plan = experiment.prepare(flags.parser_for("point", BUDGET).parse_args(argv))
-    four = sweep.state_bytes(plan.config, task, plan.members)[0]
+    four = sweep.state_bytes(sweep.init(plan.config, task, plan.members))[0]
     monkeypatch.setattr(experiment, "device_memory", lambda: (four // 2, "small"))
     compiled = []
     monkeypatch.setattr(experiment, "compile_generations", lambda *args: compiled.append(args))
