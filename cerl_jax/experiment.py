@@ -247,8 +247,7 @@ def check_memory(config: CERLConfig, task, members: list, devices: int):
     """Raises UsageError if the members' run states alone exceed the memory of the devices they are spread over.
     It traces the members' init program, whose trace `execute` then reuses to initialise or restore them."""
     limit, kind = device_memory()
-    mesh = distribute.member_mesh(devices) if devices > 1 else None  # as `execute` places them
-    total, buffers = sweep.state_bytes(jax.eval_shape(_init_program(config, task, _members_key(members), mesh)))
+    total, buffers = sweep.state_bytes(_state_shapes(config, task, members, _mesh(devices)))
     per_device = len(members) // devices
     need = total // len(members) * per_device
     if limit is not None and need > limit:
@@ -296,10 +295,20 @@ def _initial_states(config: CERLConfig, task, members: list, mesh=None):
     return _init_program(config, task, _members_key(members), mesh)()
 
 
+def _mesh(devices: int):
+    """The mesh the members are spread over, or None on one device."""
+    return distribute.member_mesh(devices) if devices > 1 else None
+
+
+def _state_shapes(config: CERLConfig, task, members: list, mesh=None):
+    """Shapes and dtypes of the members' initial states, from a trace of their init program (nothing allocated)."""
+    return jax.eval_shape(_init_program(config, task, _members_key(members), mesh))
+
+
 def _restore_target(config: CERLConfig, task, members: list, mesh=None):
     """Shapes, dtypes and placement of freshly initialised states: the structure a checkpoint restores into."""
-    abstract = jax.eval_shape(_init_program(config, task, _members_key(members), mesh))
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=_placement(mesh)), abstract)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=_placement(mesh)),
+                        _state_shapes(config, task, members, mesh))
 
 
 def _distinct_buffers(tree):
@@ -416,7 +425,7 @@ def execute(plan: Plan) -> dict:
     start = time.perf_counter()
     config, members = plan.config, plan.members
     task = _task(plan.task, plan.backend, config.max_episode_steps)
-    mesh = distribute.member_mesh(plan.devices) if plan.devices > 1 else None
+    mesh = _mesh(plan.devices)
     if plan.resume:
         states, progress = restore_latest(plan.run_dir, _restore_target(config, task, members, mesh), members)
     else:
