@@ -15,15 +15,16 @@ import numpy as np
 
 
 def member_steps(run_dir, column: str = "generation_steps") -> dict[str, dict[int, int]]:
-    """Each member's env steps per generation (or another integer `column`), keyed by 'RUN_DIR:seed'; empty
-    where the CSV lacks the column (runs from before `rollout_steps` was logged)."""
+    """Each member's env steps per generation (or another integer `column`), keyed by 'RUN_DIR:member' (by seed
+    in CSVs without a member column); empty where the CSV lacks the column (runs from before `rollout_steps`)."""
     steps = collections.defaultdict(dict)
     with open(pathlib.Path(run_dir) / "metrics.csv", newline="") as file:
         rows = csv.DictReader(file)
         if column not in (rows.fieldnames or ()):
             return {}
+        member = "member" if "member" in rows.fieldnames else "seed"
         for row in rows:
-            steps[f"{run_dir}:{row['seed']}"][int(row["generation"])] = int(row[column])
+            steps[f"{run_dir}:{row[member]}"][int(row["generation"])] = int(row[column])
     return dict(steps)
 
 

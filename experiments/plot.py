@@ -306,15 +306,17 @@ def allocation_rates(run_dir: pathlib.Path, until: float | None = None, seeds=No
 
 def allocation_table(run_dirs, pool: bool = False, until: float | None = None, seeds=None) -> str:
     """Markdown table (the paper's Table 1): mean +- std over seeds (no std for one seed) of each learner's share;
-    with `pool`, one row per task, algorithm and settings over all its folders. Columns name the gammas when every
-    row has the same; otherwise they are learner indices and each row names its gammas."""
+    with `pool`, one row per task, algorithm and settings over all its folders (a sweep's folders apart from the
+    others). Columns name the gammas when every row has the same; otherwise they are learner indices and each row
+    names its gammas."""
     groups = [[pathlib.Path(d)] for d in run_dirs]
     if pool:  # one row per task, algorithm and settings
         records = {d: json.loads((d / "config.json").read_text()) for d in map(pathlib.Path, run_dirs)}
         names = setting_names([(d, {run_label(record): None}) for d, record in records.items()])
         by_kind = {}
         for run_dir, record in records.items():
-            by_kind.setdefault((record["task"], names[run_dir, run_label(record)]), []).append(run_dir)
+            sweep = json.dumps(record.get("sweep") or {}, sort_keys=True)
+            by_kind.setdefault((record["task"], names[run_dir, run_label(record)], sweep), []).append(run_dir)
         groups = list(by_kind.values())
         for folders in groups:
             check_poolable(folders)

@@ -181,6 +181,14 @@ def test_lockstep_fits_one_member_and_prices_a_group_by_its_busiest_member(tmp_p
     assert lockstep.fit_loop_cost(pair) is None  # logged no rollout_steps
 
 
+def test_lockstep_keeps_apart_the_members_of_a_sweep_that_share_a_seed(tmp_path):
+    run = tmp_path / "sweep"
+    run.mkdir()
+    (run / "metrics.csv").write_text("member,seed,ucb_c,generation,generation_steps\n"
+                                     "0,2018,0.0,1,10\n1,2018,5.0,1,30\n0,2018,0.0,2,20\n")
+    assert lockstep.member_steps(run) == {f"{run}:0": {1: 10, 2: 20}, f"{run}:1": {1: 30}}
+
+
 def test_loop_cost_splits_a_generation_between_env_steps_and_loop_steps(tmp_path):
     steps = {1: 100, 2: 300, 3: 200, 4: 600, 5: 400, 6: 500}
     loops = {1: 10, 2: 40, 3: 90, 4: 60, 5: 100, 6: 30}

@@ -488,6 +488,28 @@ def test_plot_names_same_labelled_folders_by_the_settings_they_differ_in(full_ru
     assert names == [f"cerl ucb_c=0.0 tau={CERLConfig().tau}", "cerl ucb_c=0.0 tau=0.5"]
 
 
+def test_pooled_allocation_table_keeps_a_sweep_apart_from_unswept_folders(full_run, tmp_path):
+    plot = load_script("plot")
+    first = full_run[0]  # seeds 1 and 2, swept over ucb_c = 0 and 5
+    unswept = _copy_run(first, tmp_path / "unswept", seeds=[21, 22])  # its config as the sweep's base
+    record = json.loads((unswept / "config.json").read_text())
+    kept = [i for i, m in enumerate(record["members"]) if m["ucb_c"] == 5.0]
+    record.update(sweep={}, members=[dict(seed=record["members"][i]["seed"]) for i in kept])
+    (unswept / "config.json").write_text(json.dumps(record))
+    with open(unswept / "metrics.csv") as file:
+        rows = [r for r in csv.DictReader(file) if int(r["member"]) in kept]
+    fields = [f for f in rows[0] if f != "ucb_c"]
+    with open(unswept / "metrics.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fields, extrasaction="ignore", lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(dict(r, member=kept.index(int(r["member"]))) for r in rows)
+    rows = plot.allocation_table([first, unswept], pool=True).splitlines()[2:]
+    assert len(rows) == 3 and "(unswept, 2 seed(s))" in rows[2]
+    assert "ucb_c=0.0, 2 seed(s)" in rows[0] and "ucb_c=5.0, 2 seed(s)" in rows[1]
+    alone = plot.allocation_table([unswept]).splitlines()[2]
+    assert alone.split("|")[2:] == rows[2].split("|")[2:]  # the same shares as the folder's own table
+
+
 def test_a_legend_of_long_names_goes_below_the_axis_label(full_run, tmp_path, monkeypatch):
     plot = load_script("plot")
     first = full_run[0]
