@@ -79,6 +79,7 @@ class CERLConfig:
     value_alpha: float = 0.2
     # How learner values are normalised into (0, 1) for the UCB score: "minmax" (v - min) / (max - min);
     # "sum" (v - min) / (sum(v - min) + 0.1), the original code's, which gives the exploration term more weight.
+    # Both give the lowest value 0: with ucb_c = 0 that learner runs no rollouts while it stays the lowest.
     value_normalisation: str = "minmax"
 
     # Evaluation.

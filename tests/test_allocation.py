@@ -130,6 +130,13 @@ def test_untried_learners_get_all_the_probability():
 def test_c_zero_gives_probabilities_proportional_to_normalised_values():
     np.testing.assert_allclose(ucb_probs([0.0, 1.0, 3.0], [2, 5, 1], 0.0), [0.0, 0.25, 0.75], atol=1e-6)
     np.testing.assert_allclose(ucb_probs([-7.0, -7.0, -7.0], [2, 5, 1], 0.0), [1 / 3] * 3, atol=1e-6)
+    # The lowest learner gets no slot under either normalisation, so its value and count stay as they are.
+    values, counts = jnp.array([52.0, 90.0, 56.0]), jnp.array([2, 3, 2])
+    for normalisation in ("minmax", "sum"):
+        slots = allocation.sample_allocation(jax.random.key(1), values, counts, 0.0, 1000, normalisation)
+        assert 0 not in np.asarray(slots).tolist()
+        new_values, new_counts = update_jit(values, counts, slots, jnp.full(1000, 500.0), 0.2)
+        assert float(new_values[0]) == 52.0 and int(new_counts[0]) == 2 and float(new_values.min()) == 52.0
 
 
 def test_allocation_probs_special_cases():
