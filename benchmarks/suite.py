@@ -27,6 +27,7 @@ COMPILE_FLAGS = ("", "--xla_gpu_autotune_level=0", "--xla_gpu_enable_triton_gemm
 # (the rollout loop's test of whether every episode has ended then stays on the device), and none.
 PHYSICS_FLAGS = ("", "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL", "--xla_gpu_enable_command_buffer=")
 PHYSICS_ENVS = 70  # one seed's generation batch: 20 training and 50 test envs
+PHYSICS_TASKS = ("humanoid", "swimmer")  # MJX, and Brax's generalized backend (Swimmer's fluid)
 # The concurrent part's XLA flags: the default order of a CUDA graph's kernels (one after the other, in the
 # scheduler's order), kernels with no dependency between them free to run at once, and the same with the loops
 # recorded into the graphs too (so that the physics' solver loops and the updates can share one graph).
@@ -164,11 +165,11 @@ def main():
             res.get("error") or f"compile {res['compile_s']} s, then {res['env_steps_per_s']:,} env steps/s over "
                                 f"{res['env_steps']:,} env steps")
 
-    for flags in PHYSICS_FLAGS if "physics" in parts else ():
-        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--only", "physics", "--envs", PHYSICS_ENVS,
-                           "--steps", 300], log, a.timeout, flags)
-        results.setdefault("physics", {})[flags or "default"] = res
-        row(f"Humanoid physics loop, {PHYSICS_ENVS} envs, traced step count, {flags or 'default flags'}",
+    for task, flags in [(t, f) for t in PHYSICS_TASKS for f in PHYSICS_FLAGS] if "physics" in parts else ():
+        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--task", task, "--only", "physics", "--envs",
+                           PHYSICS_ENVS, "--steps", 300], log, a.timeout, flags)
+        results.setdefault("physics", {})[f"{task} {flags or 'default'}"] = res
+        row(f"{task.capitalize()} physics loop, {PHYSICS_ENVS} envs, traced step count, {flags or 'default flags'}",
             res.get("error") or f"{res['per_iteration_ms']['physics']:.3f} ms per env step")
 
     for flags in CONCURRENT_FLAGS if "concurrent" in parts else ():
