@@ -1,5 +1,6 @@
 """Champion score against env steps or wall-clock (mean and 95% CI over seeds, one curve per run folder), the
-score table (mean and 95% CI at given env steps and over the last tested generations) and allocation table."""
+score table (mean and 95% CI at given env steps and over the last tested generations), the window table (mean over
+the tested generations within env-step windows) and allocation table."""
 import argparse
 import collections
 import csv
@@ -288,6 +289,32 @@ def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", po
     return "\n".join(lines) + "\n"
 
 
+def window_table(run_dirs, edges, metric: str = "champion_score", pool: bool = False, until: float | None = None,
+                 seeds=None) -> str:
+    """Markdown table: per curve and env-step window [edges[i], edges[i + 1]) (the last one closed), the mean +-
+    95% CI over seeds of each seed's mean `metric` over its tested generations in the window, and (in brackets)
+    how many generations that is over all seeds; n/a where a seed has none there."""
+    record = json.loads((pathlib.Path(run_dirs[0]) / "config.json").read_text())
+    windows = list(zip(edges[:-1], edges[1:]))
+    lines = [f"| mean {metric_name(metric, record)} over the tested generations in these env-step windows (mean +- "
+             f"95% CI over seeds; generations, all seeds) | "
+             + " | ".join(f"{steps_label(lo) if lo else 0}-{steps_label(hi)}" for lo, hi in windows) + " |",
+             "| --- |" + " --- |" * len(windows)]
+    for name, curves in named_curves(run_dirs, metric, "steps", pool, until, seeds):
+        cells = []
+        for index, (lo, hi) in enumerate(windows):
+            last = index == len(windows) - 1
+            inside = [y[(x >= lo) & ((x <= hi) if last else (x < hi))] for x, y in curves]
+            if any(len(values) == 0 for values in inside):
+                cells.append("n/a")
+                continue
+            mean, half = ci_95([values.mean() for values in inside])
+            count = sum(map(len, inside))
+            cells.append(f"{mean:,.0f}" + (f" +- {half:,.0f}" if len(curves) > 1 else "") + f" ({count})")
+        lines.append(f"| {name}, {len(curves)} seed(s) | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def allocation_rates(run_dir: pathlib.Path, until: float | None = None, seeds=None):
     """{(swept settings, gammas): per-seed cumulative allocation rates}: each learner's share of all rollouts at
     the run's end (or at `until`, as in `rows_by_member`), the members grouped by their swept settings other
@@ -372,6 +399,12 @@ def main(argv=None):
     parser.add_argument("--at", metavar="STEPS,...",
                         help="env steps of the score table's columns, e.g. 100k,250k,1M (default: 10, 25, 50 and "
                              "75%% of the first folder's total_steps)")
+    parser.add_argument("--window_table", metavar="FILE.md",
+                        help="also write each curve's mean over its tested generations within the --windows "
+                             "env-step windows (mean +- 95%% CI over seeds)")
+    parser.add_argument("--windows", metavar="STEPS,...",
+                        help="the window table's edges, increasing, e.g. 0,100k,250k,500k (windows 0-100k, "
+                             "100k-250k, 250k-500k)")
     parser.add_argument("--last", type=int, default=10,
                         help="tested generations averaged in the score table's last column (default: %(default)s)")
     parser.add_argument("--until", metavar="STEPS",
@@ -388,6 +421,15 @@ def main(argv=None):
         at = [parse_steps(a) for a in args.at.split(",")] if args.at else None
     except ValueError:
         parser.error(f"--at {args.at}: not a comma-separated list of positive env-step counts (e.g. 100k,250k,1M)")
+    try:
+        edges = [0.0 if e.strip() == "0" else parse_steps(e) for e in args.windows.split(",")] if args.windows \
+            else None
+    except ValueError:
+        parser.error(f"--windows {args.windows}: not a comma-separated list of env-step counts (e.g. 0,100k,250k)")
+    if edges is not None and (len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:]))):
+        parser.error(f"--windows {args.windows}: give at least two edges, each larger than the one before")
+    if bool(args.window_table) != bool(edges):
+        parser.error("--window_table FILE.md and --windows STEPS,... go together")
     if args.last < 1:
         parser.error(f"--last {args.last}: must be at least 1")
     try:
@@ -409,13 +451,14 @@ def main(argv=None):
             if not seeds & set(held):
                 parser.error(f"--seeds {args.seeds}: {run_dir} holds none of them "
                              f"(its seeds: {', '.join(map(str, held))})")
-    if not (args.out or args.allocation_table or args.score_table):
-        parser.error("give --out FILE.png, --allocation_table FILE.md, --score_table FILE.md or several")
+    if not (args.out or args.allocation_table or args.score_table or args.window_table):
+        parser.error("give --out FILE.png, --allocation_table FILE.md, --score_table FILE.md, --window_table FILE.md "
+                     "or several")
     formats = plt.figure().canvas.get_supported_filetypes()
     plt.close("all")
     if args.out and pathlib.Path(args.out).suffix.lstrip(".").lower() not in formats:
         parser.error(f"--out {args.out}: name an image file ending in one of .{', .'.join(sorted(formats))}")
-    for output in (args.out, args.allocation_table, args.score_table):
+    for output in (args.out, args.allocation_table, args.score_table, args.window_table):
         try:  # the folders of the outputs, made as the experiments make their run folders
             if output:
                 pathlib.Path(output).parent.mkdir(parents=True, exist_ok=True)
@@ -434,6 +477,10 @@ def main(argv=None):
         tables = [score_table(args.run_dirs, at, args.last, m, args.pool, until, seeds) for m in args.metric.split(",")]
         pathlib.Path(args.score_table).write_text("\n".join(tables))
         print(f"wrote {args.score_table}")
+    if args.window_table:
+        tables = [window_table(args.run_dirs, edges, m, args.pool, until, seeds) for m in args.metric.split(",")]
+        pathlib.Path(args.window_table).write_text("\n".join(tables))
+        print(f"wrote {args.window_table}")
 
 
 if __name__ == "__main__":

@@ -606,6 +606,34 @@ def test_score_table_gives_mean_and_ci_over_seeds_at_env_steps_and_over_the_last
         assert named in capsys.readouterr().err
 
 
+def test_window_table_gives_each_seeds_mean_over_its_tested_generations_in_each_window(tmp_path, capsys):
+    plot = load_script("plot")
+    scores = [[0, 10, 20, 30, 40, 50], [0, 20, 40, 60, 80, 100], [0, 30, "nan", 90, 120, 150]]  # one untested
+    run_dir = _scores_run(tmp_path / "run", scores)
+    lines = plot.window_table([run_dir], [0, 200, 500, 700]).splitlines()
+    assert lines[0].endswith("| 0-200 | 200-500 | 500-700 |")
+    # Selected at 0 and 100 env steps: 5, 10 and 15; at 200-400 (the window's end is open): 30, 60 and 105 (the
+    # third seed's untested generation at 200 skipped); the last window, closed, holds only the tests at 500.
+    first, second, last = np.array([5.0, 10.0, 15.0]), np.array([30.0, 60.0, 105.0]), np.array([50.0, 100.0, 150.0])
+    half = lambda v: 4.303 * v.std(ddof=1) / np.sqrt(3)  # noqa: E731
+    assert lines[2] == (f"| ea, 3 seed(s) | 10 +- {half(first):,.0f} (6) | 65 +- {half(second):,.0f} (8) | "
+                        f"100 +- {half(last):,.0f} (3) |")
+    # A window where some seed has no tested generation has no figure; one seed has no interval.
+    assert plot.window_table([run_dir], [600, 700]).splitlines()[2] == "| ea, 3 seed(s) | n/a |"
+    table = tmp_path / "windows.md"
+    plot.main([str(run_dir), "--window_table", str(table), "--windows", "0,0.2k", "--seeds", "1"])
+    assert table.read_text().splitlines()[2] == "| ea, 1 seed(s) | 20 (3) |"  # 0, 20 and 40: the end is closed
+    for argv, named in ((["--windows", "0,x"], "--windows 0,x: not a comma-separated list"),
+                        (["--windows", "200,100"], "each larger than the one before"),
+                        (["--windows", "100"], "at least two edges"), ([], "go together")):
+        with pytest.raises(SystemExit):
+            plot.main([str(run_dir), "--window_table", str(table)] + argv)
+        assert named in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        plot.main([str(run_dir), "--score_table", str(table), "--windows", "0,100"])
+    assert "go together" in capsys.readouterr().err
+
+
 def test_evaluate_runs_the_saved_champion(full_run, tmp_path, capsys):
     evaluate = load_script("evaluate")
     run_dir, summary = full_run
