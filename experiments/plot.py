@@ -266,6 +266,11 @@ def steps_label(steps: float) -> str:
     return f"{steps:g}"
 
 
+def mean_ci_cell(mean: float, half: float, seeds: int) -> str:
+    """A table cell '1,234 +- 56', or '1,234' for one seed."""
+    return f"{mean:,.0f}" + (f" +- {half:,.0f}" if seeds > 1 else "")
+
+
 def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", pool: bool = False,
                 until: float | None = None, seeds=None) -> str:
     """Markdown table: per curve, the mean +- 95% CI over seeds of `metric` interpolated at each env-step count
@@ -275,7 +280,6 @@ def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", po
     lines = [f"| {metric_name(metric, record)} (mean +- 95% CI over seeds) | "
              + " | ".join(steps_label(a) for a in at) + f" | last {last} tested generations |",
              "| --- |" + " --- |" * (len(at) + 1)]
-    cell = lambda m, h, n: f"{m:,.0f}" + (f" +- {h:,.0f}" if n > 1 else "")  # noqa: E731
     for name, curves in named_curves(run_dirs, metric, "steps", pool, until, seeds):
         untested = any(len(x) == 0 for x, _ in curves)  # a seed with no tested generation has no figure
         cells = []
@@ -283,8 +287,8 @@ def score_table(run_dirs, at, last: int = 10, metric: str = "champion_score", po
             if untested or any(a < x[0] or a > x[-1] for x, _ in curves):
                 cells.append("n/a")
             else:
-                cells.append(cell(*ci_95([np.interp(a, x, y) for x, y in curves]), len(curves)))
-        cells.append("n/a" if untested else cell(*ci_95([y[-last:].mean() for _, y in curves]), len(curves)))
+                cells.append(mean_ci_cell(*ci_95([np.interp(a, x, y) for x, y in curves]), len(curves)))
+        cells.append("n/a" if untested else mean_ci_cell(*ci_95([y[-last:].mean() for _, y in curves]), len(curves)))
         lines.append(f"| {name}, {len(curves)} seed(s) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -298,7 +302,7 @@ def window_table(run_dirs, edges, metric: str = "champion_score", pool: bool = F
     windows = list(zip(edges[:-1], edges[1:]))
     lines = [f"| mean {metric_name(metric, record)} over the tested generations in these env-step windows (mean +- "
              f"95% CI over seeds; generations, all seeds) | "
-             + " | ".join(f"{steps_label(lo) if lo else 0}-{steps_label(hi)}" for lo, hi in windows) + " |",
+             + " | ".join(f"{steps_label(lo)}-{steps_label(hi)}" for lo, hi in windows) + " |",
              "| --- |" + " --- |" * len(windows)]
     for name, curves in named_curves(run_dirs, metric, "steps", pool, until, seeds):
         cells = []
@@ -308,9 +312,8 @@ def window_table(run_dirs, edges, metric: str = "champion_score", pool: bool = F
             if any(len(values) == 0 for values in inside):
                 cells.append("n/a")
                 continue
-            mean, half = ci_95([values.mean() for values in inside])
-            count = sum(map(len, inside))
-            cells.append(f"{mean:,.0f}" + (f" +- {half:,.0f}" if len(curves) > 1 else "") + f" ({count})")
+            cell = mean_ci_cell(*ci_95([values.mean() for values in inside]), len(curves))
+            cells.append(f"{cell} ({sum(map(len, inside))})")
         lines.append(f"| {name}, {len(curves)} seed(s) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -370,11 +373,12 @@ def allocation_table(run_dirs, pool: bool = False, until: float | None = None, s
     return "\n".join(lines) + "\n"
 
 
-def parse_steps(text: str) -> float:
-    """'250k' -> 250000.0, '1.5M' -> 1500000.0, '20000' -> 20000.0; ValueError otherwise or if not positive."""
+def parse_steps(text: str, allow_zero: bool = False) -> float:
+    """'250k' -> 250000.0, '1.5M' -> 1500000.0, '20000' -> 20000.0; ValueError otherwise or if not positive (or,
+    with `allow_zero`, negative)."""
     scale = {"k": 1e3, "m": 1e6}.get(text[-1:].lower(), 1.0)
     steps = float(text[:-1] if scale != 1.0 else text)
-    if not steps > 0:
+    if not (steps >= 0 if allow_zero else steps > 0):
         raise ValueError(text)
     return steps * scale
 
@@ -422,8 +426,7 @@ def main(argv=None):
     except ValueError:
         parser.error(f"--at {args.at}: not a comma-separated list of positive env-step counts (e.g. 100k,250k,1M)")
     try:
-        edges = [0.0 if e.strip() == "0" else parse_steps(e) for e in args.windows.split(",")] if args.windows \
-            else None
+        edges = [parse_steps(e, allow_zero=True) for e in args.windows.split(",")] if args.windows else None
     except ValueError:
         parser.error(f"--windows {args.windows}: not a comma-separated list of env-step counts (e.g. 0,100k,250k)")
     if edges is not None and (len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:]))):

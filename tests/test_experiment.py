@@ -618,11 +618,12 @@ def test_window_table_gives_each_seeds_mean_over_its_tested_generations_in_each_
     half = lambda v: 4.303 * v.std(ddof=1) / np.sqrt(3)  # noqa: E731
     assert lines[2] == (f"| ea, 3 seed(s) | 10 +- {half(first):,.0f} (6) | 65 +- {half(second):,.0f} (8) | "
                         f"100 +- {half(last):,.0f} (3) |")
-    # A window where some seed has no tested generation has no figure; one seed has no interval.
+    # A window where some seed has no tested generation has no figure.
     assert plot.window_table([run_dir], [600, 700]).splitlines()[2] == "| ea, 3 seed(s) | n/a |"
     table = tmp_path / "windows.md"
     plot.main([str(run_dir), "--window_table", str(table), "--windows", "0,0.2k", "--seeds", "1"])
-    assert table.read_text().splitlines()[2] == "| ea, 1 seed(s) | 20 (3) |"  # 0, 20 and 40: the end is closed
+    # One seed's cell has no interval: 0, 20 and 40 (the last window's end is closed).
+    assert table.read_text().splitlines()[2] == "| ea, 1 seed(s) | 20 (3) |"
     for argv, named in ((["--windows", "0,x"], "--windows 0,x: not a comma-separated list"),
                         (["--windows", "200,100"], "each larger than the one before"),
                         (["--windows", "100"], "at least two edges"), ([], "go together")):
