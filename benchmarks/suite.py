@@ -27,7 +27,7 @@ COMPILE_FLAGS = ("", "--xla_gpu_autotune_level=0", "--xla_gpu_enable_triton_gemm
 # (the rollout loop's test of whether every episode has ended then stays on the device), and none.
 PHYSICS_FLAGS = ("", "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL", "--xla_gpu_enable_command_buffer=")
 PHYSICS_ENVS = 70  # one seed's generation batch: 20 training and 50 test envs
-PHYSICS_TASKS = ("humanoid", "swimmer")  # MJX, and Brax's generalized backend (Swimmer's fluid)
+PHYSICS_TASKS = ("humanoid", "hopper", "swimmer")  # MJX, and Brax's generalized backend (Swimmer's fluid)
 # The concurrent part's XLA flags: the default order of a CUDA graph's kernels (one after the other, in the
 # scheduler's order), kernels with no dependency between them free to run at once, and the same with the loops
 # recorded into the graphs too (so that the physics' solver loops and the updates can share one graph).
