@@ -92,7 +92,9 @@ def original_allocation_probs(values, counts, c):
 @given(data=st.data())
 def test_sum_normalisation_gives_the_original_codes_probabilities(data):
     num_learners = data.draw(st.integers(2, 5), label="L")
-    values = data.draw(st.lists(st.floats(-5000, 5000, width=32), min_size=num_learners, max_size=num_learners))
+    # No subnormal returns: XLA on a CPU flushes them to zero, where the float64 reference keeps them apart.
+    finite_returns = st.floats(-5000, 5000, width=32, allow_subnormal=False)
+    values = data.draw(st.lists(finite_returns, min_size=num_learners, max_size=num_learners))
     counts = data.draw(st.lists(st.integers(1, 300), min_size=num_learners, max_size=num_learners))
     c = data.draw(st.sampled_from([0.0, 0.9, 5.0]))
     scores = allocation.ucb_scores(jnp.array(values, jnp.float32), jnp.array(counts), c, "sum")
