@@ -77,11 +77,13 @@ def main():
     p.add_argument("--only", default=None, help="comma-separated subset of the loops")
     p.add_argument("--unroll", action="store_true", help="each iteration's physics and cycles without loops of "
                                                          "their own (unrolled)")
+    p.add_argument("--solver", default="", metavar="KEY=VALUE,...",
+                   help="MuJoCo solver settings replaced on MJX (envs.SOLVER_OPTIONS), e.g. iterations=1")
     a = p.parse_args()
     config = CERLConfig()
     if a.small:
         config = config.replace(hidden_sizes=(16, 16), buffer_capacity=20_000)
-    task = never_ending(envs.make(a.task))
+    task = never_ending(envs.make(a.task, solver_options=envs.parse_solver_options(a.solver)))
     times, loops, compile_s = {}, {}, {}
     for name, (fn, *args) in programs(task, config, a.envs, a.steps, a.cycles, a.unroll).items():
         if a.only and name not in a.only.split(","):
@@ -105,9 +107,9 @@ def main():
     if "hidden_by_two_streams" in ms:
         print(f"two streams hid {ms['hidden_by_two_streams'] / min(ms['physics'], ms['updates']):.0%} of the "
               "shorter part")
-    print(json.dumps(dict(device=jax.devices()[0].device_kind, task=a.task, envs=a.envs, steps=a.steps,
-                          cycles=a.cycles, unroll=a.unroll, seconds=times, per_iteration_ms=ms,
-                          compile_s=compile_s, while_loops=loops)))
+    print(json.dumps(dict(device=jax.devices()[0].device_kind, task=a.task, solver=dict(task.solver_options),
+                          envs=a.envs, steps=a.steps, cycles=a.cycles, unroll=a.unroll, seconds=times,
+                          per_iteration_ms=ms, compile_s=compile_s, while_loops=loops)))
 
 
 if __name__ == "__main__":

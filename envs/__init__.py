@@ -32,10 +32,51 @@ def _episode_steps(value, default: int) -> int:
     return steps
 
 
-def make(name: str, backend: str | None = None, max_episode_steps: int | None = None) -> Task:
+# MuJoCo solver settings that `solver_options` may replace on MJX, and the values each takes.
+SOLVER_OPTIONS = {"iterations": "an integer >= 1", "ls_iterations": "an integer >= 1",
+                  "tolerance": "a number >= 0", "ls_tolerance": "a number >= 0"}
+
+
+def check_solver_options(options) -> dict:
+    """`options` checked against SOLVER_OPTIONS, as a plain dict of Python numbers."""
+    checked = {}
+    for key, value in dict(options or {}).items():
+        if key not in SOLVER_OPTIONS:
+            raise ValueError(f"unknown solver option {key!r}; valid: {', '.join(SOLVER_OPTIONS)}")
+        integral = SOLVER_OPTIONS[key].startswith("an integer")
+        try:
+            number = operator.index(value) if integral else float(value)
+        except (TypeError, ValueError):
+            number = None
+        if isinstance(value, bool) or number is None or not number >= (1 if integral else 0):
+            raise ValueError(f"solver option {key} must be {SOLVER_OPTIONS[key]}, got {value!r}")
+        checked[key] = number
+    return checked
+
+
+def parse_solver_options(text: str) -> dict:
+    """'iterations=1,ls_iterations=4' as {'iterations': 1, 'ls_iterations': 4}, checked."""
+    options = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"solver option {item!r} is not KEY=VALUE; valid keys: {', '.join(SOLVER_OPTIONS)}")
+        try:
+            options[key.strip()] = int(value)
+        except ValueError:
+            try:
+                options[key.strip()] = float(value)
+            except ValueError:
+                raise ValueError(f"solver option {key.strip()} must be a number, got {value.strip()!r}") from None
+    return check_solver_options(options)
+
+
+def make(name: str, backend: str | None = None, max_episode_steps: int | None = None,
+         solver_options: dict | None = None) -> Task:
     """Task `name` on `backend` (default: its first valid backend, mjx for brax tasks except swimmer).
 
-    Arguments are checked before any (slow) brax construction.
+    `solver_options` replace the model's MuJoCo solver settings on MJX (SOLVER_OPTIONS): this changes the
+    physics. Arguments are checked before any (slow) brax construction.
     """
     if name not in TASK_BACKENDS:
         raise ValueError(f"unknown task {name!r}; valid names: {', '.join(TASK_NAMES)}")
@@ -43,13 +84,17 @@ def make(name: str, backend: str | None = None, max_episode_steps: int | None = 
     backend = valid[0] if backend is None else backend
     if backend not in valid:
         raise ValueError(f"backend {backend!r} is not valid for task {name!r}; valid backends: {', '.join(valid)}")
+    options = check_solver_options(solver_options)
+    if options and backend != "mjx":
+        raise ValueError(f"solver_options apply to the mjx backend only, not {backend!r} (task {name!r})")
     if name == "point":
         from envs.point import DEFAULT_MAX_EPISODE_STEPS, make_point_task
 
         return make_point_task(_episode_steps(max_episode_steps, DEFAULT_MAX_EPISODE_STEPS))
     from envs.brax_tasks import DEFAULT_MAX_EPISODE_STEPS, make_brax_task
 
-    return make_brax_task(name, backend, _episode_steps(max_episode_steps, DEFAULT_MAX_EPISODE_STEPS))
+    return make_brax_task(name, backend, _episode_steps(max_episode_steps, DEFAULT_MAX_EPISODE_STEPS), options)
 
 
-__all__ = ["make", "Task", "State", "TASK_NAMES", "BACKENDS", "TASK_BACKENDS"]
+__all__ = ["make", "check_solver_options", "parse_solver_options", "Task", "State", "TASK_NAMES", "BACKENDS",
+           "TASK_BACKENDS", "SOLVER_OPTIONS"]

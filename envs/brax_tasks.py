@@ -44,12 +44,15 @@ def _brax_fluid_compatible():
         fluid.jp = _ClipKeywords()
 
 
-def make_brax_task(name: str, backend: str, max_episode_steps: int) -> Task:
-    """Builds brax env `name` on `backend` (slow: seconds) with bounds read from its actuators."""
+def make_brax_task(name: str, backend: str, max_episode_steps: int, solver_options: dict | None = None) -> Task:
+    """Builds brax env `name` on `backend` (slow: seconds) with bounds read from its actuators; `solver_options`
+    (checked by `envs.make`) replace fields of the model's `opt`."""
     from brax import envs as brax_envs
 
     _brax_fluid_compatible()
     env = brax_envs.get_environment(name, backend=backend)
+    if solver_options:
+        env.sys = env.sys.tree_replace({f"opt.{key}": value for key, value in solver_options.items()})
     low, high = np.asarray(env.sys.actuator.ctrl_range, dtype=np.float32).T
     if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
         raise ValueError(f"brax task {name!r} has unbounded actuators: low={low}, high={high}")
@@ -74,4 +77,5 @@ def make_brax_task(name: str, backend: str, max_episode_steps: int) -> Task:
         max_episode_steps=max_episode_steps,
         reset=reset,
         step=step,
+        solver_options=tuple(sorted((solver_options or {}).items())),
     )

@@ -26,3 +26,4 @@ class Task:
     max_episode_steps: int
     reset: Callable[[jax.Array], State]
     step: Callable[[State, jax.Array], State]
+    solver_options: Tuple[Tuple[str, float], ...] = ()  # MuJoCo solver settings replaced on MJX (none: the model's)

@@ -19,6 +19,14 @@ from envs import point
         (dict(name="point", backend="mjx"), ["jax"]),
         (dict(name="humanoid", max_episode_steps=0), ["max_episode_steps"]),
         (dict(name="humanoid", max_episode_steps=2.5), ["max_episode_steps"]),
+        (dict(name="point", solver_options={"iterations": 1}), ["mjx", "'jax'"]),
+        (dict(name="swimmer", solver_options={"iterations": 1}), ["mjx", "'generalized'"]),
+        (dict(name="hopper", solver_options={"solver": 1}), ["'solver'", "iterations, ls_iterations"]),
+        (dict(name="hopper", solver_options={"iterations": 0}), ["iterations", "an integer >= 1", "0"]),
+        (dict(name="hopper", solver_options={"ls_iterations": 4.0}), ["ls_iterations", "an integer >= 1"]),
+        (dict(name="hopper", solver_options={"iterations": True}), ["iterations", "True"]),
+        (dict(name="hopper", solver_options={"tolerance": -1e-8}), ["tolerance", "a number >= 0"]),
+        (dict(name="hopper", solver_options={"ls_tolerance": float("nan")}), ["ls_tolerance", "nan"]),
     ],
 )
 def test_make_rejects_bad_arguments_quickly(kwargs, expected):
@@ -28,6 +36,18 @@ def test_make_rejects_bad_arguments_quickly(kwargs, expected):
     assert time.perf_counter() - start < 1.0
     for word in expected:
         assert word in str(error.value)
+
+
+def test_parse_solver_options():
+    assert envs.parse_solver_options("") == {}
+    options = envs.parse_solver_options(" iterations=1, ls_iterations=4,tolerance=1e-6,")
+    assert options == {"iterations": 1, "ls_iterations": 4, "tolerance": 1e-6}
+    assert type(options["iterations"]) is int and type(options["tolerance"]) is float
+    for text, words in [("iterations", ["KEY=VALUE"]), ("iterations=many", ["iterations", "'many'"]),
+                        ("iterations=2.5", ["iterations", "an integer"]), ("cone=1", ["'cone'"])]:
+        with pytest.raises(ValueError) as error:
+            envs.parse_solver_options(text)
+        assert all(word in str(error.value) for word in words), str(error.value)
 
 
 def test_registry():
@@ -173,3 +193,21 @@ def test_swimmer_in_its_viscous_fluid_coasts_to_rest():
     speed = np.asarray(jax.jit(speeds)(jax.random.PRNGKey(0)))
     assert np.all(np.isfinite(speed))
     assert speed[-1] < 0.5 * speed[19]
+
+
+def test_solver_options_reach_the_physics(hopper):
+    """One Newton iteration a frame (Brax's Humanoid setting) moves a falling hopper otherwise than the model's 4."""
+    lowered = envs.make("hopper", solver_options={"iterations": 1, "ls_iterations": 4})
+    assert lowered.solver_options == (("iterations", 1), ("ls_iterations", 4)) and hopper.solver_options == ()
+
+    def passive_obs(task):
+        def body(state, _):
+            state = jax.vmap(task.step)(state, jnp.zeros((2, task.action_size), jnp.float32))
+            return state, state.obs
+        state = jax.vmap(task.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+        return jax.lax.scan(body, state, None, length=150)[1]
+
+    model, changed = (np.asarray(jax.jit(passive_obs, static_argnums=0)(task)) for task in (hopper, lowered))
+    assert np.all(np.isfinite(changed))
+    np.testing.assert_allclose(changed[:5], model[:5], atol=1e-5)  # in the air at first: no contact to solve
+    assert np.abs(changed - model).max() > 1e-2  # on the ground the solver's iterations show

@@ -651,6 +651,11 @@ def test_evaluate_runs_the_saved_champion(full_run, tmp_path, capsys):
     assert evaluate.evaluate(run_dir, 3, seed=5)["returns"] != result["returns"]
     with pytest.raises(SystemExit, match="no best_champion.msgpack"):
         evaluate.load_champion(_copy_run(run_dir, tmp_path / "copy"))
+    with pytest.raises(SystemExit):  # a bad solver setting is a usage error, before any episode
+        evaluate.main([str(run_dir), "--solver", "iterations=0"])
+    assert "--solver: solver option iterations must be an integer >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="mjx backend only"):  # this run's task steps in pure JAX
+        evaluate.main([str(run_dir), "--solver", "iterations=1"])
 
 
 def test_metric_cells_read_back_to_the_same_float32():
