@@ -28,6 +28,9 @@ COMPILE_FLAGS = ("", "--xla_gpu_autotune_level=0", "--xla_gpu_enable_triton_gemm
 PHYSICS_FLAGS = ("", "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL", "--xla_gpu_enable_command_buffer=")
 PHYSICS_ENVS = 70  # one seed's generation batch: 20 training and 50 test envs
 PHYSICS_TASKS = ("humanoid", "hopper", "swimmer")  # MJX, and Brax's generalized backend (Swimmer's fluid)
+# Then each of these tasks' loop, default flags, with fewer Newton iterations of MJX's solver than its model's (4 on
+# Hopper): faster, but other physics (one iteration changes a hopping champion's score, two hardly; BENCHMARKS.md).
+PHYSICS_SOLVERS = (("hopper", "iterations=2"), ("hopper", "iterations=1"))
 # The concurrent part's XLA flags: the default order of a CUDA graph's kernels (one after the other, in the
 # scheduler's order), kernels with no dependency between them free to run at once, and the same with the loops
 # recorded into the graphs too (so that the physics' solver loops and the updates can share one graph).
@@ -170,6 +173,12 @@ def main():
                            PHYSICS_ENVS, "--steps", 300], log, a.timeout, flags)
         results.setdefault("physics", {})[f"{task} {flags or 'default'}"] = res
         row(f"{task.capitalize()} physics loop, {PHYSICS_ENVS} envs, traced step count, {flags or 'default flags'}",
+            res.get("error") or f"{res['per_iteration_ms']['physics']:.3f} ms per env step")
+    for task, solver in PHYSICS_SOLVERS if "physics" in parts else ():
+        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--task", task, "--only", "physics", "--envs",
+                           PHYSICS_ENVS, "--steps", 300, "--solver", solver], log, a.timeout)
+        results.setdefault("physics", {})[f"{task} solver {solver}"] = res
+        row(f"{task.capitalize()} physics loop, {PHYSICS_ENVS} envs, default flags, solver {solver} (other physics)",
             res.get("error") or f"{res['per_iteration_ms']['physics']:.3f} ms per env step")
 
     for flags in CONCURRENT_FLAGS if "concurrent" in parts else ():
