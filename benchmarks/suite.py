@@ -168,18 +168,18 @@ def main():
             res.get("error") or f"compile {res['compile_s']} s, then {res['env_steps_per_s']:,} env steps/s over "
                                 f"{res['env_steps']:,} env steps")
 
+    def time_physics(task, key, setting, flags="", extra=()):
+        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--task", task, "--only", "physics", "--envs",
+                           PHYSICS_ENVS, "--steps", 300, *extra], log, a.timeout, flags)
+        results.setdefault("physics", {})[key] = res
+        row(f"{task.capitalize()} physics loop, {PHYSICS_ENVS} envs, {setting}",
+            res.get("error") or f"{res['per_iteration_ms']['physics']:.3f} ms per env step")
+
     for task, flags in [(t, f) for t in PHYSICS_TASKS for f in PHYSICS_FLAGS] if "physics" in parts else ():
-        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--task", task, "--only", "physics", "--envs",
-                           PHYSICS_ENVS, "--steps", 300], log, a.timeout, flags)
-        results.setdefault("physics", {})[f"{task} {flags or 'default'}"] = res
-        row(f"{task.capitalize()} physics loop, {PHYSICS_ENVS} envs, traced step count, {flags or 'default flags'}",
-            res.get("error") or f"{res['per_iteration_ms']['physics']:.3f} ms per env step")
+        time_physics(task, f"{task} {flags or 'default'}", f"traced step count, {flags or 'default flags'}", flags)
     for task, solver in PHYSICS_SOLVERS if "physics" in parts else ():
-        res, _ = run_json([ROOT / "benchmarks" / "overlap.py", "--task", task, "--only", "physics", "--envs",
-                           PHYSICS_ENVS, "--steps", 300, "--solver", solver], log, a.timeout)
-        results.setdefault("physics", {})[f"{task} solver {solver}"] = res
-        row(f"{task.capitalize()} physics loop, {PHYSICS_ENVS} envs, default flags, solver {solver} (other physics)",
-            res.get("error") or f"{res['per_iteration_ms']['physics']:.3f} ms per env step")
+        time_physics(task, f"{task} solver {solver}", f"default flags, solver {solver} (other physics)",
+                     extra=("--solver", solver))
 
     for flags in CONCURRENT_FLAGS if "concurrent" in parts else ():
         name = flags or "default flags"

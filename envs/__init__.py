@@ -20,21 +20,36 @@ TASK_BACKENDS = {
 TASK_NAMES = tuple(TASK_BACKENDS)
 
 
+def _count(value) -> int | None:
+    """`value` as an int if it is an integer >= 1 (a bool is not), else None."""
+    try:
+        number = operator.index(value)
+    except TypeError:
+        return None
+    return None if isinstance(value, bool) or number < 1 else number
+
+
 def _episode_steps(value, default: int) -> int:
     if value is None:
         return default
-    try:
-        steps = operator.index(value)
-    except TypeError:
-        raise ValueError(f"max_episode_steps must be an integer >= 1, got {value!r}") from None
-    if isinstance(value, bool) or steps < 1:
+    steps = _count(value)
+    if steps is None:
         raise ValueError(f"max_episode_steps must be an integer >= 1, got {value!r}")
     return steps
 
 
-# MuJoCo solver settings that `solver_options` may replace on MJX, and the values each takes.
-SOLVER_OPTIONS = {"iterations": "an integer >= 1", "ls_iterations": "an integer >= 1",
-                  "tolerance": "a number >= 0", "ls_tolerance": "a number >= 0"}
+# MuJoCo solver settings that `solver_options` may replace on MJX: counts (integers >= 1) and tolerances (>= 0).
+SOLVER_OPTIONS = {"iterations": int, "ls_iterations": int, "tolerance": float, "ls_tolerance": float}
+_ALLOWED = {int: "an integer >= 1", float: "a number >= 0"}
+
+
+def _tolerance(value) -> float | None:
+    """`value` as a float if it is a number >= 0 (a bool is not), else None."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return None
+    return None if isinstance(value, bool) or not number >= 0 else number
 
 
 def check_solver_options(options) -> dict:
@@ -43,13 +58,10 @@ def check_solver_options(options) -> dict:
     for key, value in dict(options or {}).items():
         if key not in SOLVER_OPTIONS:
             raise ValueError(f"unknown solver option {key!r}; valid: {', '.join(SOLVER_OPTIONS)}")
-        integral = SOLVER_OPTIONS[key].startswith("an integer")
-        try:
-            number = operator.index(value) if integral else float(value)
-        except (TypeError, ValueError):
-            number = None
-        if isinstance(value, bool) or number is None or not number >= (1 if integral else 0):
-            raise ValueError(f"solver option {key} must be {SOLVER_OPTIONS[key]}, got {value!r}")
+        kind = SOLVER_OPTIONS[key]
+        number = _count(value) if kind is int else _tolerance(value)
+        if number is None:
+            raise ValueError(f"solver option {key} must be {_ALLOWED[kind]}, got {value!r}")
         checked[key] = number
     return checked
 

@@ -44,7 +44,8 @@ def evaluate(run_dir, episodes: int = 100, seed: int = 0, solver_options: dict |
     result = rollout.run_episodes(task, networks, actors, jax.random.PRNGKey(seed), 0.0, collect=False,
                                   max_steps=cerl.episode_limit(config, task))
     returns, lengths = np.asarray(result.returns), np.asarray(result.lengths)
-    return dict(task=task.name, backend=task.backend, solver_options=dict(task.solver_options), member=int(saved["member"]), seed=int(saved["seed"]),
+    return dict(task=task.name, backend=task.backend, solver_options=dict(task.solver_options),
+                member=int(saved["member"]), seed=int(saved["seed"]),
                 stored_score=float(saved["score"]), episodes=episodes, mean=float(returns.mean()),
                 std=float(returns.std()), min=float(returns.min()), max=float(returns.max()),
                 mean_length=float(lengths.mean()), returns=returns.tolist())
