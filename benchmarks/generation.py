@@ -3,7 +3,8 @@
 XLA_FLAGS in the environment apply; no compiled program is loaded from or kept in a cache. By default the
 programs are built as `experiments/` builds them (the episodes' start states drawn by a second program,
 compiled beside the generations in another thread); `--resets inside` compiles the resets into one program.
-`--unroll` traces every loop of a static length unrolled (`phases.unrolled_loops`): with
+`--unroll` traces every loop of a static length unrolled (`phases.unrolled_loops`, MJX's line search as its scan):
+with
 `--update_order during_rollouts --cycles_per_rollout_step N` a rollout step's physics and cycles then hold no loop
 of their own."""
 import argparse
@@ -14,10 +15,9 @@ import time
 import jax
 import numpy as np
 
-import envs
 from cerl_jax import experiment, sweep
 from cerl_jax.config import CERLConfig
-from phases import unrolled_loops
+from phases import make_task, unrolled_loops
 
 
 def main():
@@ -34,7 +34,7 @@ def main():
                    help="CERLConfig.cycles_per_rollout_step (needs --update_order during_rollouts)")
     p.add_argument("--unroll", action="store_true", help="loops of a static length traced unrolled")
     a = p.parse_args()
-    task = envs.make(a.task, a.backend)
+    task = make_task(a.task, a.backend, unroll=a.unroll)
     config = CERLConfig(update_order=a.update_order, cycles_per_rollout_step=a.cycles_per_rollout_step)
     members = sweep.grid(config, list(range(a.seeds)))
     states = sweep.init(config, task, members)

@@ -4,7 +4,7 @@ each step, against each part alone, with the cycles on the default stream and on
 The cycles of one step have no loop of their own (their count is static), so the host can issue them and go on
 to the physics, whose solver loops it must drive; the second stream needs
 XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true and does nothing on a CPU. `--unroll` traces the physics'
-inner loops (brax's frames, MJX's line search) and the cycles fully unrolled, so that a loop iteration holds no
+inner loops (brax's frames, MJX's line search as its scan) and the cycles fully unrolled, so that a loop iteration holds no
 loop of its own and XLA can record it as one CUDA graph, where `--xla_gpu_command_buffer_scheduling_mode=CONCURRENT`
 may run the updates' kernels beside the physics'."""
 import argparse
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import envs
 from cerl_jax import cerl, portfolio
 from cerl_jax.config import CERLConfig
-from phases import full_buffer, never_ending, on_side_stream, seconds, unrolled_loops
+from phases import full_buffer, make_task, never_ending, on_side_stream, seconds, unrolled_loops
 
 
 def traced_unrolled(fn):
@@ -79,11 +79,14 @@ def main():
                                                          "their own (unrolled)")
     p.add_argument("--solver", default="", metavar="KEY=VALUE,...",
                    help="MuJoCo solver settings replaced on MJX (envs.SOLVER_OPTIONS), e.g. iterations=1")
+    p.add_argument("--line_search", choices=envs.LINE_SEARCHES, default=None,
+                   help="MJX's line-search loop (envs.LINE_SEARCHES; default: while, or scan with --unroll)")
     a = p.parse_args()
     config = CERLConfig()
     if a.small:
         config = config.replace(hidden_sizes=(16, 16), buffer_capacity=20_000)
-    task = never_ending(envs.make(a.task, solver_options=envs.parse_solver_options(a.solver)))
+    task = never_ending(make_task(a.task, unroll=a.unroll, line_search=a.line_search,
+                                  solver_options=envs.parse_solver_options(a.solver)))
     times, loops, compile_s = {}, {}, {}
     for name, (fn, *args) in programs(task, config, a.envs, a.steps, a.cycles, a.unroll).items():
         if a.only and name not in a.only.split(","):
@@ -108,7 +111,8 @@ def main():
         print(f"two streams hid {ms['hidden_by_two_streams'] / min(ms['physics'], ms['updates']):.0%} of the "
               "shorter part")
     print(json.dumps(dict(device=jax.devices()[0].device_kind, task=a.task, solver=dict(task.solver_options),
-                          envs=a.envs, steps=a.steps, cycles=a.cycles, unroll=a.unroll, seconds=times,
+                          line_search=task.line_search, envs=a.envs, steps=a.steps, cycles=a.cycles,
+                          unroll=a.unroll, seconds=times,
                           per_iteration_ms=ms, compile_s=compile_s, while_loops=loops)))
 
 

@@ -21,6 +21,13 @@ from cerl_jax.run_folder import MetricsLog
 WAYS = ("after", "during", "inside")  # the update orders of `_generations`
 
 
+def make_task(name: str, backend=None, max_episode_steps=None, unroll: bool = False, line_search=None, **kwargs):
+    """`envs.make`; with `unroll` and no `line_search`, an MJX task's line search is MJX's scan (it unrolls too)."""
+    if line_search is None and unroll and (backend or envs.TASK_BACKENDS.get(name, ("",))[0]) == "mjx":
+        line_search = "scan"
+    return envs.make(name, backend, max_episode_steps, line_search=line_search, **kwargs)
+
+
 def never_ending(task):
     """The task with termination switched off: every episode runs to the step limit (the physics is unchanged)."""
     def step(state, action):
@@ -248,7 +255,7 @@ def main():
         config = config.replace(hidden_sizes=(16, 16), buffer_capacity=20_000, max_episode_steps=50)
     if a.max_episode_steps:
         config = config.replace(max_episode_steps=a.max_episode_steps)
-    task = envs.make(a.task, a.backend, config.max_episode_steps)
+    task = make_task(a.task, a.backend, config.max_episode_steps, a.unroll)
     result = measure(task, config, a.repeats, a.side_stream or a.whole_only, ways, a.unroll)
     print(table(result))
     print(json.dumps(result))

@@ -31,6 +31,9 @@ PHYSICS_TASKS = ("humanoid", "hopper", "swimmer")  # MJX, and Brax's generalized
 # Then each of these tasks' loop, default flags, with fewer Newton iterations of MJX's solver than its model's (4 on
 # Hopper): faster, but other physics (one iteration changes a hopping champion's score, two hardly; BENCHMARKS.md).
 PHYSICS_SOLVERS = (("hopper", "iterations=2"), ("hopper", "iterations=1"))
+# MJX's own line search (a scan of all the model's ls_iterations steps) under the first two PHYSICS_FLAGS, beside
+# the rows above, whose line search stops with the batch's last (envs.LINE_SEARCHES): the same physics.
+PHYSICS_SCAN_TASKS = ("hopper",)
 # The concurrent part's XLA flags: the default order of a CUDA graph's kernels (one after the other, in the
 # scheduler's order), kernels with no dependency between them free to run at once, and the same with the loops
 # recorded into the graphs too (so that the physics' solver loops and the updates can share one graph).
@@ -180,6 +183,9 @@ def main():
     for task, solver in PHYSICS_SOLVERS if "physics" in parts else ():
         time_physics(task, f"{task} solver {solver}", f"default flags, solver {solver} (other physics)",
                      extra=("--solver", solver))
+    for task, flags in [(t, f) for t in PHYSICS_SCAN_TASKS for f in PHYSICS_FLAGS[:2]] if "physics" in parts else ():
+        time_physics(task, f"{task} scan {flags or 'default'}", f"MJX's line-search scan, {flags or 'default flags'}",
+                     flags, extra=("--line_search", "scan"))
 
     for flags in CONCURRENT_FLAGS if "concurrent" in parts else ():
         name = flags or "default flags"

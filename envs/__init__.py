@@ -83,12 +83,19 @@ def parse_solver_options(text: str) -> dict:
     return check_solver_options(options)
 
 
+# How MJX's line search loops: "while" stops with the batch's last search, "scan" (MJX's own) runs every one of
+# the model's ls_iterations steps. Both compute the same values; only "scan" can be reverse-differentiated. By
+# default a model's line search of more than brax_tasks.SHORT_LINE_SEARCH steps runs as "while".
+LINE_SEARCHES = ("while", "scan")
+
+
 def make(name: str, backend: str | None = None, max_episode_steps: int | None = None,
-         solver_options: dict | None = None) -> Task:
+         solver_options: dict | None = None, line_search: str | None = None) -> Task:
     """Task `name` on `backend` (default: its first valid backend, mjx for brax tasks except swimmer).
 
     `solver_options` replace the model's MuJoCo solver settings on MJX (SOLVER_OPTIONS): this changes the
-    physics. Arguments are checked before any (slow) brax construction.
+    physics. `line_search` (LINE_SEARCHES, MJX only) changes only its speed. Arguments are checked before any
+    (slow) brax construction.
     """
     if name not in TASK_BACKENDS:
         raise ValueError(f"unknown task {name!r}; valid names: {', '.join(TASK_NAMES)}")
@@ -99,14 +106,19 @@ def make(name: str, backend: str | None = None, max_episode_steps: int | None = 
     options = check_solver_options(solver_options)
     if options and backend != "mjx":
         raise ValueError(f"solver_options apply to the mjx backend only, not {backend!r} (task {name!r})")
+    if line_search is not None and line_search not in LINE_SEARCHES:
+        raise ValueError(f"line_search must be one of {', '.join(map(repr, LINE_SEARCHES))}, got {line_search!r}")
+    if line_search is not None and backend != "mjx":
+        raise ValueError(f"line_search applies to the mjx backend only, not {backend!r} (task {name!r})")
     if name == "point":
         from envs.point import DEFAULT_MAX_EPISODE_STEPS, make_point_task
 
         return make_point_task(_episode_steps(max_episode_steps, DEFAULT_MAX_EPISODE_STEPS))
     from envs.brax_tasks import DEFAULT_MAX_EPISODE_STEPS, make_brax_task
 
-    return make_brax_task(name, backend, _episode_steps(max_episode_steps, DEFAULT_MAX_EPISODE_STEPS), options)
+    return make_brax_task(name, backend, _episode_steps(max_episode_steps, DEFAULT_MAX_EPISODE_STEPS), options,
+                          line_search)
 
 
 __all__ = ["make", "check_solver_options", "parse_solver_options", "Task", "State", "TASK_NAMES", "BACKENDS",
-           "TASK_BACKENDS", "SOLVER_OPTIONS"]
+           "TASK_BACKENDS", "SOLVER_OPTIONS", "LINE_SEARCHES"]

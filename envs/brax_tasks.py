@@ -1,6 +1,9 @@
 """Brax MuJoCo-style locomotion tasks wrapped as `Task`s (no time limit, no auto-reset)."""
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,8 +11,58 @@ import numpy as np
 from envs.task import Task
 
 DEFAULT_MAX_EPISODE_STEPS = 1000
+# A model's line search of at most this many steps stays MJX's scan by default (Brax's Humanoid sets 4, and its
+# searches take 2-4 steps, so a while loop would save nothing); longer ones (MuJoCo's 50) run as a while loop.
+SHORT_LINE_SEARCH = 4
 # TF32 matmuls destabilise MJX physics on recent GPUs; the physics traces at full float32 precision.
 PHYSICS_PRECISION = "highest"
+
+
+# Whether the step being traced runs MJX's line search as a while loop that ends with the batch's last search.
+_EARLY_EXIT = contextvars.ContextVar("cerl_jax_line_search_early_exit", default=False)
+
+
+def _line_search_loop(mjx_loop):
+    """MJX's line-search loop, or within `_early_exit_line_search` a while loop computing the same values: MJX's
+    scan runs all `max_iter` steps (under vmap each skipped step is computed and discarded), this one stops once
+    no env of the batch goes on. It cannot be reverse-differentiated."""
+    def loop(cond_fun, body_fun, init_val, max_iter):
+        if not _EARLY_EXIT.get():
+            return mjx_loop(cond_fun, body_fun, init_val, max_iter)
+
+        def step(carry):
+            count, value, _ = carry
+            value = body_fun(value)
+            return count + 1, value, cond_fun(value)
+
+        carry = (jnp.int32(0), init_val, cond_fun(init_val))
+        return jax.lax.while_loop(lambda c: c[2] & (c[0] < max_iter), step, carry)[1]
+
+    loop.mjx_loop = mjx_loop
+    return loop
+
+
+@contextlib.contextmanager
+def _early_exit_line_search():
+    """Within it MJX's line search traces as the while loop of `_line_search_loop`."""
+    from mujoco.mjx._src import solver
+
+    if not hasattr(solver._while_loop_scan, "mjx_loop"):  # installed once; outside the context MJX's own runs
+        solver._while_loop_scan = _line_search_loop(solver._while_loop_scan)
+    token = _EARLY_EXIT.set(True)
+    try:
+        yield
+    finally:
+        _EARLY_EXIT.reset(token)
+
+
+def _check_line_search_hook():
+    """line_search="while" replaces mujoco-mjx's `solver._while_loop_scan` (3.17.0 has it) while a step traces."""
+    from mujoco.mjx._src import solver
+
+    if not callable(getattr(solver, "_while_loop_scan", None)):
+        raise ValueError("line_search='while' needs mujoco-mjx's solver._while_loop_scan, which this mujoco-mjx "
+                         "lacks: install mujoco-mjx 3.17.0 or pass line_search='scan'")
 
 
 def _as_float32(state):
@@ -44,26 +97,32 @@ def _brax_fluid_compatible():
         fluid.jp = _ClipKeywords()
 
 
-def make_brax_task(name: str, backend: str, max_episode_steps: int, solver_options: dict | None = None) -> Task:
+def make_brax_task(name: str, backend: str, max_episode_steps: int, solver_options: dict | None = None,
+                   line_search: str | None = None) -> Task:
     """Builds brax env `name` on `backend` (slow: seconds) with bounds read from its actuators; `solver_options`
-    (checked by `envs.make`) replace fields of the model's `opt`."""
+    and `line_search` (checked by `envs.make`) replace fields of the model's `opt` and pick MJX's line-search loop."""
     from brax import envs as brax_envs
 
     _brax_fluid_compatible()
     env = brax_envs.get_environment(name, backend=backend)
     if solver_options:
         env.sys = env.sys.tree_replace({f"opt.{key}": value for key, value in solver_options.items()})
+    if backend == "mjx" and line_search is None:
+        line_search = "scan" if int(env.sys.opt.ls_iterations) <= SHORT_LINE_SEARCH else "while"
+    if line_search == "while":
+        _check_line_search_hook()
     low, high = np.asarray(env.sys.actuator.ctrl_range, dtype=np.float32).T
     if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
         raise ValueError(f"brax task {name!r} has unbounded actuators: low={low}, high={high}")
     low32, high32 = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
+    physics = _early_exit_line_search if line_search == "while" else contextlib.nullcontext
 
     def reset(key: jax.Array):
-        with jax.default_matmul_precision(PHYSICS_PRECISION):
+        with jax.default_matmul_precision(PHYSICS_PRECISION), physics():
             return _as_float32(env.reset(key))
 
     def step(state, action: jax.Array):
-        with jax.default_matmul_precision(PHYSICS_PRECISION):
+        with jax.default_matmul_precision(PHYSICS_PRECISION), physics():
             return _as_float32(env.step(state, jnp.clip(action, low32, high32)))
 
     obs_shape = jax.eval_shape(reset, jax.random.PRNGKey(0)).obs.shape
@@ -78,4 +137,5 @@ def make_brax_task(name: str, backend: str, max_episode_steps: int, solver_optio
         reset=reset,
         step=step,
         solver_options=tuple(sorted((solver_options or {}).items())),
+        line_search=line_search,
     )

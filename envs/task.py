@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Tuple
+from typing import Any, Callable, Optional, Tuple
 
 import jax
 
@@ -27,3 +27,4 @@ class Task:
     reset: Callable[[jax.Array], State]
     step: Callable[[State, jax.Array], State]
     solver_options: Tuple[Tuple[str, float], ...] = ()  # MuJoCo solver settings replaced on MJX (none: the model's)
+    line_search: Optional[str] = None  # MJX's line-search loop: "while" or "scan" (None: no MJX physics)

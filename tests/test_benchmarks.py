@@ -249,26 +249,42 @@ def test_unrolled_loops_trace_static_loops_unrolled_and_compute_the_same():
         assert overlap.while_loops(jax.jit(fn).lower(x, n).compile()) == 3
 
 
+def test_unrolled_benchmarks_take_mjx_line_search_scan(monkeypatch):
+    made = []
+    monkeypatch.setattr(envs, "make", lambda *args, **kwargs: made.append((args, kwargs)))
+    phases.make_task("humanoid", unroll=True)
+    phases.make_task("humanoid")
+    phases.make_task("swimmer", unroll=True)
+    phases.make_task("hopper", unroll=True, line_search="while", solver_options={"iterations": 2})
+    assert [kwargs for _, kwargs in made] == [dict(line_search="scan"), dict(line_search=None),
+                                              dict(line_search=None),
+                                              dict(line_search="while", solver_options={"iterations": 2})]
+
+
 def test_suite_physics_part_times_each_task_under_each_flag(tmp_path, monkeypatch, capsys):
     calls = []
 
     def fake_run_json(argv, log, timeout, xla_flags=""):
         task = argv[argv.index("--task") + 1]
         solver = argv[argv.index("--solver") + 1] if "--solver" in argv else ""
-        calls.append((pathlib.Path(argv[0]).name, task, xla_flags, solver))
-        ms = dict(swimmer=14.0, hopper=8.0).get(task, 2.0) / (4 if solver else 1)
+        line_search = argv[argv.index("--line_search") + 1] if "--line_search" in argv else ""
+        calls.append((pathlib.Path(argv[0]).name, task, xla_flags, solver, line_search))
+        ms = dict(swimmer=14.0, hopper=8.0).get(task, 2.0) / (4 if solver else 1) * (2 if line_search else 1)
         return dict(device="X", per_iteration_ms=dict(physics=ms)), 1.0
 
     monkeypatch.setattr(suite, "run_json", fake_run_json)
     monkeypatch.setattr(sys, "argv", ["suite.py", "--parts", "physics", "--out", str(tmp_path)])
     suite.main()
-    assert calls == [("overlap.py", task, flags, "") for task in ("humanoid", "hopper", "swimmer")
-                     for flags in suite.PHYSICS_FLAGS] + [("overlap.py", "hopper", "", "iterations=2"),
-                                                          ("overlap.py", "hopper", "", "iterations=1")]
+    assert calls == [("overlap.py", task, flags, "", "") for task in ("humanoid", "hopper", "swimmer")
+                     for flags in suite.PHYSICS_FLAGS] + [("overlap.py", "hopper", "", "iterations=2", ""),
+                                                          ("overlap.py", "hopper", "", "iterations=1", "")] + [
+        ("overlap.py", "hopper", flags, "", "scan") for flags in suite.PHYSICS_FLAGS[:2]]
     table = capsys.readouterr().out.split("| measurement (X) | figure |")[1]
     assert table.count("| Swimmer physics loop, 70 envs") == 3 and table.count("| 14.000 ms per env step |") == 3
-    assert table.count("| Hopper physics loop, 70 envs") == 5 and table.count("| 8.000 ms per env step |") == 3
+    assert table.count("| Hopper physics loop, 70 envs") == 7 and table.count("| 8.000 ms per env step |") == 3
     assert table.count("| Hopper physics loop, 70 envs, default flags, solver iterations=") == 2
+    assert table.count("| Hopper physics loop, 70 envs, MJX's line-search scan, ") == 2
+    assert table.count("| 16.000 ms per env step |") == 2
     assert table.count("| Humanoid physics loop, 70 envs") == 3
     assert table.count("| 2.000 ms per env step |") == 5  # Humanoid's three, Hopper's two solver rows (8 / 4)
-    assert len(json.loads((tmp_path / "results.json").read_text())["physics"]) == 11
+    assert len(json.loads((tmp_path / "results.json").read_text())["physics"]) == 13

@@ -27,6 +27,8 @@ from envs import point
         (dict(name="hopper", solver_options={"iterations": True}), ["iterations", "True"]),
         (dict(name="hopper", solver_options={"tolerance": -1e-8}), ["tolerance", "a number >= 0"]),
         (dict(name="hopper", solver_options={"ls_tolerance": float("nan")}), ["ls_tolerance", "nan"]),
+        (dict(name="hopper", line_search="zoom"), ["line_search", "'while'", "'scan'", "'zoom'"]),
+        (dict(name="swimmer", line_search="scan"), ["line_search", "mjx", "'generalized'"]),
     ],
 )
 def test_make_rejects_bad_arguments_quickly(kwargs, expected):
@@ -199,6 +201,7 @@ def test_solver_options_reach_the_physics(hopper):
     """One Newton iteration a frame (Brax's Humanoid setting) moves a falling hopper otherwise than the model's 4."""
     lowered = envs.make("hopper", solver_options={"iterations": 1, "ls_iterations": 4})
     assert lowered.solver_options == (("iterations", 1), ("ls_iterations", 4)) and hopper.solver_options == ()
+    assert (lowered.line_search, hopper.line_search) == ("scan", "while")  # 4 line-search steps stay a scan
 
     def passive_obs(task):
         def body(state, _):
@@ -211,3 +214,67 @@ def test_solver_options_reach_the_physics(hopper):
     assert np.all(np.isfinite(changed))
     np.testing.assert_allclose(changed[:5], model[:5], atol=1e-5)  # in the air at first: no contact to solve
     assert np.abs(changed - model).max() > 1e-2  # on the ground the solver's iterations show
+
+
+def _scan_lengths(jaxpr) -> list:
+    """Lengths of every lax.scan in a (closed) jaxpr, nested ones included."""
+    jaxpr = getattr(jaxpr, "jaxpr", jaxpr)
+    lengths = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            lengths.append(eqn.params["length"])
+        for value in eqn.params.values():
+            for inner in value if isinstance(value, (tuple, list)) else (value,):
+                if hasattr(inner, "eqns") or hasattr(inner, "jaxpr"):
+                    lengths += _scan_lengths(inner)
+    return lengths
+
+
+def test_line_search_while_loop_is_mjx_loop_cut_short():
+    """Batched or not, the while loop returns what MJX's scan-based loop does, with and without hitting max_iter."""
+    from mujoco.mjx._src import solver
+
+    from envs.brax_tasks import _early_exit_line_search, _line_search_loop
+
+    mjx_loop = getattr(solver._while_loop_scan, "mjx_loop", solver._while_loop_scan)
+    ours = _line_search_loop(mjx_loop)
+
+    def collatz(loop, start):  # steps to reach 1, at most 12: members stop after different counts
+        def body(carry):
+            x, steps = carry
+            return jnp.where(x % 2 == 0, x // 2, 3 * x + 1), steps + 1
+        return loop(lambda carry: carry[0] != 1, body, (start, jnp.int32(0)), 12)
+
+    starts = jnp.arange(1, 40, dtype=jnp.int32)
+    with _early_exit_line_search():
+        batched = jax.jit(jax.vmap(lambda x: collatz(ours, x)))(starts)
+        single = jax.jit(lambda x: collatz(ours, x))(starts[6])
+    expected = jax.vmap(lambda x: collatz(mjx_loop, x))(starts)
+    assert np.array_equal(np.asarray(batched), np.asarray(expected))
+    assert set(np.asarray(batched[1]).tolist()) >= {0, 3, 12} and int(single[1]) == int(expected[1][6]) == 12
+    # Outside the context the loop is MJX's own, vmapped to a scan of all 12 steps.
+    assert 12 in _scan_lengths(jax.make_jaxpr(jax.vmap(lambda x: collatz(ours, x)))(starts))
+
+
+def test_line_search_while_loop_steps_hopper_as_mjx_scan_does(hopper):
+    """The default line search stops with the batch's last search, MJX's scan runs all 50 steps: the same physics
+    (equal up to XLA's rounding, which on this CPU's fast-compile settings shows in the last digits)."""
+    mjx_scan = envs.make("hopper", line_search="scan")
+    assert (hopper.line_search, mjx_scan.line_search) == ("while", "scan")
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (40, 3, 3), minval=-1.0, maxval=1.0)
+
+    def rollout(task):
+        def body(state, action):
+            state = jax.vmap(task.step)(state, action)
+            return state, (state.obs, state.reward, state.done)
+        state = jax.vmap(task.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+        return jax.lax.scan(body, state, actions)[1]
+
+    ours, theirs = (jax.jit(rollout, static_argnums=0)(task) for task in (hopper, mjx_scan))
+    for a, b in zip(ours, theirs):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-4)
+    assert np.asarray(ours[0]).std(axis=1).max() > 1e-2  # the envs took different paths
+    state = jax.vmap(hopper.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    lengths = {task.line_search: _scan_lengths(jax.make_jaxpr(jax.vmap(task.step))(state, actions[0]))
+               for task in (hopper, mjx_scan)}
+    assert 50 in lengths["scan"] and 50 not in lengths["while"]  # hopper.xml keeps MuJoCo's 50 line-search steps
