@@ -516,9 +516,11 @@ def run(args) -> dict:
     return execute(prepare(args))
 
 
-def main(task_name: str, total_steps: int, description: str | None = None, presets=(), argv=None) -> dict:
-    """Entry point of an experiment script: parses `argv`, reports bad flags as usage errors, runs."""
-    parser = parser_for(task_name, total_steps, description, presets)
+def main(task_name: str, total_steps: int, description: str | None = None, presets=(), argv=None,
+         loop_graphs: bool = False) -> dict:
+    """Entry point of an experiment script: parses `argv`, reports bad flags as usage errors, runs;
+    `loop_graphs` is the script's default of --loop_graphs."""
+    parser = parser_for(task_name, total_steps, description, presets, loop_graphs)
     args = parser.parse_args(argv)
     try:
         xla_setup.use_xla_switches(args)

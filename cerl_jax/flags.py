@@ -13,6 +13,7 @@ DEFAULT_SEEDS = (2018, 2019, 2020, 2021, 2022)
 DEFAULT_COMPILATION_CACHE = "~/.cache/cerl_jax/xla"
 CONCURRENT_KERNELS = "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"  # what --concurrent_kernels adds
 DETERMINISTIC_OPS = "--xla_gpu_deterministic_ops=true"  # what --deterministic_ops adds
+LOOP_GRAPHS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"  # what --loop_graphs adds
 # Settings that only steer a run: a resumed run may change them (unset, they keep the saved values).
 CONTROL_DEFAULTS = dict(generations_per_call=1, checkpoint_every=20, keep_checkpoints=3, devices=1)
 
@@ -113,8 +114,10 @@ def config_from_args(args, base: CERLConfig | None = None) -> CERLConfig:
     return (base or CERLConfig()).replace(**config_overrides(args))
 
 
-def parser_for(task_name: str, total_steps: int, description: str | None = None, presets=()):
-    """The command line of an experiment script: config flags, run flags and preset switches."""
+def parser_for(task_name: str, total_steps: int, description: str | None = None, presets=(),
+               loop_graphs: bool = False):
+    """The command line of an experiment script: config flags, run flags and preset switches; `loop_graphs` is
+    the script's default of --loop_graphs."""
     parser = argparse.ArgumentParser(description=description,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     run = parser.add_argument_group("run")
@@ -154,6 +157,12 @@ def parser_for(task_name: str, total_steps: int, description: str | None = None,
                      help="true: the CUDA graphs XLA records run kernels that do not depend on each other at once "
                           f"(adds {CONCURRENT_KERNELS} to XLA_FLAGS; GPU only); false: one after another. Default: "
                           "true, unless XLA_FLAGS sets another scheduling mode or JAX has already started")
+    run.add_argument("--loop_graphs", type=_parse_bool, metavar="true|false",
+                     help="true: XLA records while loops and conditionals into its CUDA graphs too, so that a loop's "
+                          f"test of whether to go on stays on the GPU (adds {LOOP_GRAPHS} to XLA_FLAGS; GPU only): "
+                          "MJX's solver loops several times an env step on Hopper, Walker2d and HalfCheetah. "
+                          f"Default: {_show(loop_graphs)} in this script, unless XLA_FLAGS sets command buffers "
+                          "otherwise or JAX has already started")
     run.add_argument("--deterministic_ops", type=_parse_bool, default=False, metavar="true|false",
                      help="true: a GPU run repeats bit for bit, at about a third fewer env steps/s (adds "
                           f"{DETERMINISTIC_OPS} to XLA_FLAGS); default false: XLA's faster GPU scatters and "
@@ -164,7 +173,8 @@ def parser_for(task_name: str, total_steps: int, description: str | None = None,
     presets = (SMALL, *presets)
     for preset in presets:
         run.add_argument(f"--{preset.name}", action="store_true", help=preset.help)
-    parser.set_defaults(presets=presets, default_task=task_name, default_total_steps=total_steps)
+    parser.set_defaults(presets=presets, default_task=task_name, default_total_steps=total_steps,
+                        default_loop_graphs=loop_graphs)
     return add_config_flags(parser)
 
 

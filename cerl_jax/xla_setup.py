@@ -6,7 +6,7 @@ import warnings
 import jax
 from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
-from cerl_jax.flags import CONCURRENT_KERNELS, DEFAULT_COMPILATION_CACHE, DETERMINISTIC_OPS, UsageError
+from cerl_jax.flags import CONCURRENT_KERNELS, DEFAULT_COMPILATION_CACHE, DETERMINISTIC_OPS, LOOP_GRAPHS, UsageError
 
 
 def use_compilation_cache(folder: str | None):
@@ -59,9 +59,11 @@ def add_xla_flag(flag: str, switch: str, required: bool = True) -> bool:
 
 
 def use_xla_switches(args):
-    """Puts --concurrent_kernels (on unless false, and required only where given) and --deterministic_ops into
-    XLA_FLAGS before JAX starts."""
+    """Puts --concurrent_kernels (on unless false), --loop_graphs (the script's default unless given; both
+    required only where given) and --deterministic_ops into XLA_FLAGS before JAX starts."""
     if args.concurrent_kernels is not False:
         add_xla_flag(CONCURRENT_KERNELS, "--concurrent_kernels true", required=args.concurrent_kernels is True)
+    if args.loop_graphs or (args.loop_graphs is None and getattr(args, "default_loop_graphs", False)):
+        add_xla_flag(LOOP_GRAPHS, "--loop_graphs true", required=args.loop_graphs is True)
     if args.deterministic_ops:
         add_xla_flag(DETERMINISTIC_OPS, "--deterministic_ops true")

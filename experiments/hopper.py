@@ -19,4 +19,4 @@ MOTIVATING = Preset("motivating", "the motivating example: CERL with gammas 0.0,
                     config=dict(gammas=(0.0, 1.0), bootstrap_truncation=False), run=dict(total_steps=5_000_000))
 
 if __name__ == "__main__":
-    main("hopper", 1_500_000, __doc__, presets=[MOTIVATING])
+    main("hopper", 1_500_000, __doc__, presets=[MOTIVATING], loop_graphs=True)

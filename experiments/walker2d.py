@@ -9,4 +9,4 @@ if importlib.util.find_spec("cerl_jax") is None:  # run from a checkout without 
 from cerl_jax.experiment import main  # noqa: E402
 
 if __name__ == "__main__":
-    main("walker2d", 2_000_000, __doc__)
+    main("walker2d", 2_000_000, __doc__, loop_graphs=True)

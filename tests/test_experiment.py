@@ -845,8 +845,23 @@ def test_xla_switches_add_their_flags_before_jax_starts(monkeypatch):
         xla_setup.use_xla_switches(parse("--deterministic_ops", "true"))
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops")  # a bare boolean flag reads as true
     assert xla_setup.add_xla_flag(flags.DETERMINISTIC_OPS, "--deterministic_ops true")
-    # XLA accepts both flags where they do nothing (this CPU), so the switches are safe on any machine.
-    env = dict(os.environ, XLA_FLAGS=f"{flags.CONCURRENT_KERNELS} {flags.DETERMINISTIC_OPS}")
+    # Loop graphs: the script's default (Hopper's on, the others' off) unless given; kept out where XLA_FLAGS
+    # sets command buffers otherwise, a usage error there only where given.
+    looping = lambda *argv: flags.parser_for("hopper", 100, loop_graphs=True).parse_args(list(argv))  # noqa: E731
+    for args, expected in [(looping(), f"{flags.CONCURRENT_KERNELS} {flags.LOOP_GRAPHS}"),
+                           (looping("--loop_graphs", "false"), flags.CONCURRENT_KERNELS),
+                           (parse(), flags.CONCURRENT_KERNELS),
+                           (parse("--loop_graphs", "true"), f"{flags.CONCURRENT_KERNELS} {flags.LOOP_GRAPHS}")]:
+        monkeypatch.setenv("XLA_FLAGS", "")
+        xla_setup.use_xla_switches(args)
+        assert os.environ["XLA_FLAGS"] == expected
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_command_buffer=")
+    xla_setup.use_xla_switches(looping("--concurrent_kernels", "false"))
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_enable_command_buffer="
+    with pytest.raises(flags.UsageError, match="--loop_graphs true conflicts"):
+        xla_setup.use_xla_switches(looping("--loop_graphs", "true"))
+    # XLA accepts the flags where they do nothing (this CPU), so the switches are safe on any machine.
+    env = dict(os.environ, XLA_FLAGS=f"{flags.CONCURRENT_KERNELS} {flags.DETERMINISTIC_OPS} {flags.LOOP_GRAPHS}")
     done = subprocess.run([sys.executable, "-c", "import jax; print(float(jax.numpy.ones(2).sum()))"], env=env,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "2.0", done.stderr
@@ -855,7 +870,7 @@ def test_xla_switches_add_their_flags_before_jax_starts(monkeypatch):
 def test_xla_switches_after_jax_started(tmp_path, monkeypatch, capsys):
     jax.numpy.ones(1).block_until_ready()  # this process has started JAX
     monkeypatch.setenv("XLA_FLAGS", "")
-    for switch in ("--concurrent_kernels", "--deterministic_ops"):  # given: a usage error before anything runs
+    for switch in ("--concurrent_kernels", "--deterministic_ops", "--loop_graphs"):  # given: a usage error first
         with pytest.raises(SystemExit):
             run_main(TINY + ["--run_dir", str(tmp_path / "r"), switch, "true"])
         assert "before JAX has started" in capsys.readouterr().err and not (tmp_path / "r").exists()
