@@ -4,9 +4,8 @@ XLA_FLAGS in the environment apply; no compiled program is loaded from or kept i
 programs are built as `experiments/` builds them (the episodes' start states drawn by a second program,
 compiled beside the generations in another thread); `--resets inside` compiles the resets into one program.
 `--unroll` traces every loop of a static length unrolled (`phases.unrolled_loops`, MJX's line search as its scan):
-with
-`--update_order during_rollouts --cycles_per_rollout_step N` a rollout step's physics and cycles then hold no loop
-of their own."""
+with `--update_order during_rollouts --cycles_per_rollout_step N` a rollout step's physics and cycles then hold no
+loop of their own."""
 import argparse
 import hashlib
 import json

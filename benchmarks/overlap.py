@@ -4,9 +4,9 @@ each step, against each part alone, with the cycles on the default stream and on
 The cycles of one step have no loop of their own (their count is static), so the host can issue them and go on
 to the physics, whose solver loops it must drive; the second stream needs
 XLA_FLAGS=--xla_gpu_experimental_stream_annotation=true and does nothing on a CPU. `--unroll` traces the physics'
-inner loops (brax's frames, MJX's line search as its scan) and the cycles fully unrolled, so that a loop iteration holds no
-loop of its own and XLA can record it as one CUDA graph, where `--xla_gpu_command_buffer_scheduling_mode=CONCURRENT`
-may run the updates' kernels beside the physics'."""
+inner loops (brax's frames, MJX's line search as its scan) and the cycles fully unrolled, so that a loop iteration
+holds no loop of its own and XLA can record it as one CUDA graph, where
+`--xla_gpu_command_buffer_scheduling_mode=CONCURRENT` may run the updates' kernels beside the physics'."""
 import argparse
 import json
 import time

@@ -44,11 +44,7 @@ def _line_search_loop(mjx_loop):
 
 @contextlib.contextmanager
 def _early_exit_line_search():
-    """Within it MJX's line search traces as the while loop of `_line_search_loop`."""
-    from mujoco.mjx._src import solver
-
-    if not hasattr(solver._while_loop_scan, "mjx_loop"):  # installed once; outside the context MJX's own runs
-        solver._while_loop_scan = _line_search_loop(solver._while_loop_scan)
+    """Within it MJX's line search (once `_install_line_search_loop` has run) traces as the while loop."""
     token = _EARLY_EXIT.set(True)
     try:
         yield
@@ -56,13 +52,16 @@ def _early_exit_line_search():
         _EARLY_EXIT.reset(token)
 
 
-def _check_line_search_hook():
-    """line_search="while" replaces mujoco-mjx's `solver._while_loop_scan` (3.17.0 has it) while a step traces."""
+def _install_line_search_loop():
+    """Puts `_line_search_loop` in place of mujoco-mjx's `solver._while_loop_scan` (3.17.0 has it), once; outside
+    `_early_exit_line_search` it runs MJX's own."""
     from mujoco.mjx._src import solver
 
     if not callable(getattr(solver, "_while_loop_scan", None)):
         raise ValueError("line_search='while' needs mujoco-mjx's solver._while_loop_scan, which this mujoco-mjx "
                          "lacks: install mujoco-mjx 3.17.0 or pass line_search='scan'")
+    if not hasattr(solver._while_loop_scan, "mjx_loop"):
+        solver._while_loop_scan = _line_search_loop(solver._while_loop_scan)
 
 
 def _as_float32(state):
@@ -110,7 +109,7 @@ def make_brax_task(name: str, backend: str, max_episode_steps: int, solver_optio
     if backend == "mjx" and line_search is None:
         line_search = "scan" if int(env.sys.opt.ls_iterations) <= SHORT_LINE_SEARCH else "while"
     if line_search == "while":
-        _check_line_search_hook()
+        _install_line_search_loop()
     low, high = np.asarray(env.sys.actuator.ctrl_range, dtype=np.float32).T
     if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
         raise ValueError(f"brax task {name!r} has unbounded actuators: low={low}, high={high}")
